@@ -1,0 +1,516 @@
+"""Unitree Aliengo velocity-command locomotion in MJX, as the paper's Tables 2 and 3 describe.
+
+Brax `Env` interface: `reset(rng) -> State`, `step(state, action) -> State`, both jittable and
+vmappable; batching and auto-reset are the training script's job. Construction takes one
+`AliengoConfig`; every bad value is reported there, naming the field.
+
+What a step does (50 Hz policy, 4 physics substeps of 5 ms):
+  1. q_target = q_default + action_scale * action; for the first `delay_substeps` substeps of
+     the step the previous target is still in force (randomised system delay).
+  2. Each substep: tau = motor_strength * (Kp (q_target - q) - Kd qdot), clipped to the motor
+     limits, with `info["disturbance"]` (N, world frame, norm clipped to max_force) applied at
+     the trunk's centre of mass.
+  3. Rewards (Table 2), cost C = R_task_max - R_task, termination, command resampling,
+     observations.
+
+`state.info` keys other code relies on:
+  disturbance (3,)   the external force for the coming step, N, world frame (see envs/disturbance.py)
+  command (3,)       vx, vy (m/s, base frame), yaw rate (rad/s)
+  task_reward        sum of the starred (task) terms with their scales, before dt scaling
+  R_task_max         the upper bound of task_reward (1.5)
+  cost               R_task_max - task_reward, in [0, R_task_max]
+  truncation         1.0 when the episode ended by time-out (bootstrap from the last state)
+  fell               1.0 when it ended by a fall (no bootstrap)
+`state.metrics` holds every reward term's contribution (scale * dt * raw term) by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from envs import disturbance, randomisation, rewards, terrain
+
+ASSETS = os.path.join(os.path.dirname(__file__), "assets")
+SCENE_XML = os.path.join(ASSETS, "scene_aliengo.xml")
+
+LEGS = ("FR", "FL", "RR", "RL")
+JOINT_NAMES = tuple(f"{leg}_{part}_joint" for leg in LEGS for part in ("hip", "thigh", "calf"))
+# Nominal standing pose (rad), per leg hip, thigh, calf: thigh 0.8 front / 1.0 rear.
+DEFAULT_JOINT_POS = np.array([0.0, 0.8, -1.5] * 2 + [0.0, 1.0, -1.5] * 2, np.float32)
+# rad/s, from shared/robots/aliengo.md (the model file holds ranges and torque limits).
+JOINT_VEL_LIMITS = np.array([20.0, 20.0, 15.89] * 4, np.float32)
+
+# PD gains. The paper's Table 3 nominal (Kp 20, Kd 0.5) are A1 gains: on this 22.6 kg model,
+# zero action, nominal pose, the trunk collapses to the ground within 2 s with Kp 20 / Kd 0.5,
+# sags to 0.29 m with Kp 30 / Kd 1, and stands at 0.331 m with Kp 40 / Kd 2 (measured with
+# MJX, feet-only contacts). The lab's Aliengo code uses 40 / 2, so those are the nominal gains
+# here; Table 3's x[0.8, 1.2] multipliers apply to them.
+KP_NOMINAL = 40.0
+KD_NOMINAL = 2.0
+
+# Table 2. Starred terms (the task reward R_task) and auxiliary ones; scale before dt.
+TASK_REWARD_SCALES = {"tracking_lin_vel": 1.0, "tracking_ang_vel": 0.5}
+AUX_REWARD_SCALES = {
+    "lin_vel_z": -2.0,
+    "ang_vel_xy": -0.05,
+    "joint_power": -2e-5,
+    "joint_power_distribution": -1e-5,
+    "joint_acc": -2.5e-7,
+    "action_rate": -0.01,
+    "smoothness": -0.01,
+    "joint_pos_limits": -5.0,
+    "joint_vel_limits": -5.0,
+    "torque_limits": -5.0,
+    "orientation": -0.2,
+    "base_height": -1.0,
+}
+REWARD_SCALES = {**TASK_REWARD_SCALES, **AUX_REWARD_SCALES}
+# Each task term is at most 1, so R_task <= sum of the task scales (cost is computed before
+# dt scaling, so that C is O(1) per step; see README "Units of C and ||d||").
+R_TASK_MAX = float(sum(TASK_REWARD_SCALES.values()))
+
+# Observation scales (legged_gym's) and per-term uniform noise amplitudes (in scaled units
+# divided by the scale, as legged_gym does: noise * scale).
+OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "joint_pos": 1.0, "joint_vel": 0.05}
+COMMAND_SCALE = np.array([2.0, 2.0, 0.25], np.float32)
+NOISE = {"ang_vel": 0.2, "gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
+FORCE_OBS_SCALE = 0.01  # 100 N -> 1.0 in the privileged observation
+
+PROPRIO_SIZE = 3 + 3 + 3 + 12 + 12 + 12  # command, ang vel, gravity, q - q0, qdot, last action
+# The privileged (critic and disturber) observation, in order: (name, size).
+PRIVILEGED_LAYOUT = (
+    ("proprio", PROPRIO_SIZE),  # the actor's current frame, without noise
+    ("lin_vel", 3),  # base frame, x OBS_SCALES["lin_vel"]
+    ("disturbance", 3),  # the force applied during the last step, N x FORCE_OBS_SCALE, world
+    ("physics", 5),  # friction, restitution, Kp factor, Kd factor, delay / max delay
+    ("motor_strength", 12),  # factor - 1
+    ("base_height", 1),  # m above the ground under the base
+    ("foot_contacts", 4),  # 1.0 where a foot touches the ground
+)
+
+
+def privileged_slice(name: str) -> slice:
+    """Where a part of PRIVILEGED_LAYOUT sits in obs["privileged_state"]."""
+    start = 0
+    for part, size in PRIVILEGED_LAYOUT:
+        if part == name:
+            return slice(start, start + size)
+        start += size
+    raise KeyError(name)
+
+
+@dataclasses.dataclass(frozen=True)
+class AliengoConfig:
+    """Everything that changes what the env simulates. Validated on construction."""
+
+    terrain: str = "flat"
+    # Command ranges (min, max), sampled uniformly per episode and every command_resample_s.
+    lin_vel_x: tuple[float, float] = (-1.0, 1.0)  # m/s
+    lin_vel_y: tuple[float, float] = (-1.0, 1.0)  # m/s
+    ang_vel_yaw: tuple[float, float] = (-1.0, 1.0)  # rad/s
+    # (vx, vy, yaw rate) held for the whole episode instead of sampling (evaluation:
+    # the paper's test command is (1.0, 0.0, 0.0)).
+    fixed_command: Optional[tuple[float, float, float]] = None
+    command_resample_s: float = 10.0
+    episode_length_s: float = 20.0
+    randomise: bool = True
+    randomisation: randomisation.RandomisationConfig = randomisation.RandomisationConfig()
+    max_force: float = 100.0  # N, the norm of info["disturbance"] is clipped to this
+    obs_noise: float = 1.0  # multiplies the per-term noise amplitudes; 0 turns noise off
+    history_length: int = 6  # proprioceptive frames stacked in the actor observation
+    action_scale: float = 0.5
+    action_clip: float = 10.0  # actions are clipped to [-action_clip, action_clip]
+    kp: float = KP_NOMINAL
+    kd: float = KD_NOMINAL
+    base_height_target: float = 0.33  # m above the ground; the measured nominal standing height
+    # The limit terms count a joint when it leaves this fraction of its range (centred), of
+    # its velocity limit or of its torque limit (legged_gym's soft_dof_pos_limit).
+    soft_limit_fraction: float = 0.9
+    # Fall detection: trunk or thigh boxes touching the ground, |roll| or |pitch| above these,
+    # or the base lower than min_base_height above the ground.
+    max_roll: float = 0.8  # rad
+    max_pitch: float = 1.0  # rad
+    min_base_height: float = 0.15  # m
+    sim_dt: float = 0.005  # s
+    decimation: int = 4  # physics substeps per control step
+
+    def __post_init__(self):
+        if self.terrain not in terrain.TERRAIN_NAMES:
+            raise ValueError(
+                f"terrain: unknown terrain {self.terrain!r}; choose one of {terrain.TERRAIN_NAMES}"
+            )
+        for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: command range min {lo} > max {hi}")
+        if self.fixed_command is not None and len(self.fixed_command) != 3:
+            raise ValueError(f"fixed_command: needs (vx, vy, yaw_rate), got {self.fixed_command}")
+        if self.max_force < 0:
+            raise ValueError(f"max_force: must be >= 0 N, got {self.max_force}")
+        positive = ("command_resample_s", "episode_length_s", "action_scale", "action_clip",
+                    "kp", "sim_dt", "soft_limit_fraction", "max_roll", "max_pitch")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("obs_noise", "kd", "min_base_height"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.history_length < 1 or self.decimation < 1:
+            raise ValueError("history_length and decimation: must be >= 1")
+
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        return self.sim_dt * self.decimation
+
+
+def load_model(config: AliengoConfig, heightfield: terrain.HeightField) -> mujoco.MjModel:
+    """The scene with the floor's hfield sized and filled from `heightfield`."""
+    spec = mujoco.MjSpec.from_file(SCENE_XML)
+    hfield = spec.hfields[0]
+    hfield.nrow, hfield.ncol = heightfield.nrow, heightfield.ncol
+    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, 1.0, heightfield.base_depth]
+    hfield.userdata = heightfield.heights.astype(np.float32).ravel().tolist()
+    spec.option.timestep = config.sim_dt
+    return spec.compile()
+
+
+def quat_to_rot(quat: jnp.ndarray) -> jnp.ndarray:
+    """(w, x, y, z) unit quaternion -> (3, 3) rotation matrix, body to world."""
+    w, x, y, z = quat
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def yaw_quat(yaw: jnp.ndarray) -> jnp.ndarray:
+    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+
+
+BOX_CORNER_SIGNS = np.array(
+    [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32
+)  # (8, 3)
+
+
+class AliengoEnv(Env):
+    """See the module docstring. `env.dt` is the control period (0.02 s)."""
+
+    def __init__(self, config: AliengoConfig = AliengoConfig()):
+        self.config = config
+        self.heightfield = terrain.make_heightfield(config.terrain)
+        self.mj_model = load_model(config, self.heightfield)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+
+        def body(name):
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+        def geom(name):
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+        self.trunk_body_id = body("trunk")
+        self.floor_geom_id = geom("floor")
+        self.foot_geom_ids = np.array([geom(f"{leg}_foot") for leg in LEGS])
+        self.foot_radius = float(m.geom_size[self.foot_geom_ids[0], 0])
+        # Boxes whose ground contact is a fall: trunk and thighs, checked at their corners.
+        self.fall_geom_ids = np.array([geom("trunk")] + [geom(f"{leg}_thigh") for leg in LEGS])
+        self.fall_geom_half_sizes = jnp.asarray(m.geom_size[self.fall_geom_ids], jnp.float32)
+
+        joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+        self.qpos_index = np.array([m.jnt_qposadr[j] for j in joint_ids])
+        self.qvel_index = np.array([m.jnt_dofadr[j] for j in joint_ids])
+        assert list(self.qpos_index) == list(range(7, 19)), "joints must follow the free joint"
+        self.joint_range = np.array([m.jnt_range[j] for j in joint_ids], np.float32)  # (12, 2)
+        self.torque_limits = np.array(m.actuator_ctrlrange[:, 1], np.float32)  # (12,)
+        self.default_joint_pos = jnp.asarray(DEFAULT_JOINT_POS)
+
+        middle = self.joint_range.mean(axis=1)
+        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.soft_limit_fraction
+        self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
+        self.soft_joint_vel_limit = jnp.asarray(JOINT_VEL_LIMITS * config.soft_limit_fraction)
+        self.soft_torque_limit = jnp.asarray(self.torque_limits * config.soft_limit_fraction)
+
+        self.heights = jnp.asarray(self.heightfield.heights)
+        self.episode_steps = int(round(config.episode_length_s / config.dt))
+        self.command_resample_steps = int(round(config.command_resample_s / config.dt))
+        self.R_task_max = R_TASK_MAX
+        self._data_template = mjx.put_data(m, mujoco.MjData(m))
+        self._noise_scales = self._make_noise_scales()
+
+    # ----------------------------------------------------------------- Brax Env properties
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    @property
+    def action_size(self) -> int:
+        return 12
+
+    @property
+    def observation_size(self) -> dict:
+        return {
+            "state": (self.config.history_length * PROPRIO_SIZE,),
+            "privileged_state": (sum(size for _, size in PRIVILEGED_LAYOUT),),
+        }
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    # ----------------------------------------------------------------- helpers
+    def ground_height(self, xy: jnp.ndarray) -> jnp.ndarray:
+        hf = self.heightfield
+        return terrain.ground_height(self.heights, hf.half_size_x, hf.half_size_y, xy)
+
+    def _make_noise_scales(self) -> jnp.ndarray:
+        """Uniform noise amplitude for each entry of the proprioceptive frame."""
+        return jnp.concatenate([
+            jnp.zeros(3),  # commands
+            jnp.full(3, NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
+            jnp.full(3, NOISE["gravity"]),
+            jnp.full(12, NOISE["joint_pos"] * OBS_SCALES["joint_pos"]),
+            jnp.full(12, NOISE["joint_vel"] * OBS_SCALES["joint_vel"]),
+            jnp.zeros(12),  # last action
+        ]) * self.config.obs_noise
+
+    def _sample_command(self, rng: jax.Array) -> jnp.ndarray:
+        c = self.config
+        if c.fixed_command is not None:
+            return jnp.asarray(c.fixed_command, jnp.float32)
+        lo = jnp.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
+        hi = jnp.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
+        return jax.random.uniform(rng, (3,), jnp.float32, lo, hi)
+
+    def _kinematics(self, data) -> dict:
+        """Base-frame quantities every reward, observation and termination reads."""
+        rot = quat_to_rot(data.qpos[3:7])  # body -> world
+        base_pos = data.qpos[:3]
+        return {
+            "rot": rot,
+            "lin_vel": rot.T @ data.qvel[:3],  # body frame (MJX qvel[:3] is world frame)
+            "ang_vel": data.qvel[3:6],  # body frame already
+            "gravity": rot.T @ jnp.array([0.0, 0.0, -1.0]),
+            "height": base_pos[2] - self.ground_height(base_pos[:2]),
+            "q": data.qpos[7:],
+            "qd": data.qvel[6:],
+        }
+
+    def _foot_contacts(self, data) -> jnp.ndarray:
+        """(4,) 1.0 where a foot touches the ground (within 1 cm), read geometrically."""
+        foot_pos = data.geom_xpos[self.foot_geom_ids]  # (4, 3)
+        clearance = foot_pos[:, 2] - self.ground_height(foot_pos[:, :2]) - self.foot_radius
+        return (clearance < 0.01).astype(jnp.float32)
+
+    def _fall_contact(self, data) -> jnp.ndarray:
+        """True when a corner of the trunk box or of a thigh box is at or below the ground."""
+        pos = data.geom_xpos[self.fall_geom_ids]  # (5, 3)
+        mat = data.geom_xmat[self.fall_geom_ids]  # (5, 3, 3)
+        offsets = self.fall_geom_half_sizes[:, None, :] * BOX_CORNER_SIGNS[None]  # (5, 8, 3)
+        corners = pos[:, None, :] + jnp.einsum("gij,gkj->gki", mat, offsets)  # (5, 8, 3)
+        return jnp.any(corners[..., 2] <= self.ground_height(corners[..., :2]))
+
+    def _proprio(self, kin: dict, command: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
+        """(PROPRIO_SIZE,) one noise-free frame of what the robot itself can measure."""
+        return jnp.concatenate([
+            command * COMMAND_SCALE,
+            kin["ang_vel"] * OBS_SCALES["ang_vel"],
+            kin["gravity"],
+            (kin["q"] - self.default_joint_pos) * OBS_SCALES["joint_pos"],
+            kin["qd"] * OBS_SCALES["joint_vel"],
+            last_action,
+        ])
+
+    def _privileged(self, proprio, kin, force, params, data) -> jnp.ndarray:
+        """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only
+        the simulator knows."""
+        max_delay = max(1, self.config.randomisation.delay_substeps[1])
+        parts = {
+            "proprio": proprio,
+            "lin_vel": kin["lin_vel"] * OBS_SCALES["lin_vel"],
+            "disturbance": force * FORCE_OBS_SCALE,
+            "physics": jnp.stack([params["friction"], params["restitution"], params["kp_factor"],
+                                  params["kd_factor"], params["delay_substeps"] / max_delay]),
+            "motor_strength": params["motor_strength"] - 1.0,
+            "base_height": kin["height"][None],
+            "foot_contacts": self._foot_contacts(data),
+        }
+        return jnp.concatenate([parts[name] for name, _ in PRIVILEGED_LAYOUT])
+
+    def _observe(self, kin, command, last_action, force, params, data, history, rng):
+        """Returns (obs dict, new history). The history holds noisy frames, newest last."""
+        proprio = self._proprio(kin, command, last_action)
+        noise = jax.random.uniform(rng, proprio.shape, minval=-1.0, maxval=1.0)
+        noisy = proprio + noise * self._noise_scales
+        history = jnp.concatenate([history[1:], noisy[None]], axis=0)
+        obs = {
+            "state": history.reshape(-1),
+            "privileged_state": self._privileged(proprio, kin, force, params, data),
+        }
+        return obs, history
+
+    # ----------------------------------------------------------------- reset / step
+    def reset(self, rng: jax.Array) -> State:
+        c = self.config
+        k_params, k_joints, k_yaw, k_cmd, k_noise, rng = jax.random.split(rng, 6)
+        if c.randomise:
+            params = randomisation.sample_params(k_params, c.randomisation, 12)
+            joint_factor = jax.random.uniform(
+                k_joints, (12,), jnp.float32, *c.randomisation.initial_joint_factor)
+        else:
+            params = randomisation.nominal_params(12)
+            joint_factor = jnp.ones(12)
+        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
+        q0 = jnp.clip(self.default_joint_pos * joint_factor, lo, hi)
+        yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
+        spawn_xy = jnp.zeros(2)
+
+        # Place the base so that the lowest foot sits 5 mm above the ground under it.
+        model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
+        qpos = jnp.concatenate([jnp.array([0.0, 0.0, 0.0]), yaw_quat(yaw), q0])
+        qpos = qpos.at[:2].set(spawn_xy)
+        data = self._data_template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
+        data = mjx.kinematics(model, data)
+        foot_pos = data.geom_xpos[self.foot_geom_ids]
+        lift = jnp.max(self.ground_height(foot_pos[:, :2]) - foot_pos[:, 2]) + self.foot_radius
+        data = data.replace(qpos=qpos.at[2].set(lift + 0.005))
+        data = mjx.forward(model, data)
+
+        command = self._sample_command(k_cmd)
+        zeros12 = jnp.zeros(12)
+        force = jnp.zeros(3)
+        kin = self._kinematics(data)
+        # Start the history with copies of the first frame, as if the robot had stood still.
+        first = self._proprio(kin, command, zeros12)
+        history = jnp.tile(first[None], (c.history_length, 1))
+        obs, history = self._observe(kin, command, zeros12, force, params, data, history, k_noise)
+        info = {
+            "rng": rng,
+            "command": command,
+            "disturbance": force,
+            "randomisation": params,
+            "episode_step": jnp.int32(0),
+            "last_action": zeros12,
+            "last_last_action": zeros12,
+            "last_joint_vel": jnp.zeros(12),
+            "obs_history": history,
+            "task_reward": jnp.float32(0.0),
+            "R_task_max": jnp.float32(self.R_task_max),
+            "cost": jnp.float32(0.0),
+            "truncation": jnp.float32(0.0),
+            "fell": jnp.float32(0.0),
+        }
+        metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
+        return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
+
+    def step(self, state: State, action: jnp.ndarray) -> State:
+        c = self.config
+        info = dict(state.info)
+        params = info["randomisation"]
+        rng, k_cmd, k_noise = jax.random.split(info["rng"], 3)
+        action = jnp.clip(action, -c.action_clip, c.action_clip)
+
+        # --- physics: PD control with delay, external force on the trunk
+        model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
+        force = disturbance.clip_force_norm(info["disturbance"], c.max_force)  # (3,) N, world
+        data = state.pipeline_state
+        data = data.replace(
+            xfrc_applied=disturbance.apply_body_force(data.xfrc_applied, self.trunk_body_id, force))
+        previous_target = self.default_joint_pos + c.action_scale * info["last_action"]
+        target = self.default_joint_pos + c.action_scale * action
+        kp = c.kp * params["kp_factor"]
+        kd = c.kd * params["kd_factor"]
+
+        def substep(data, k):
+            q_target = jnp.where(k < params["delay_substeps"], previous_target, target)
+            tau = kp * (q_target - data.qpos[7:]) - kd * data.qvel[6:]
+            tau = jnp.clip(params["motor_strength"] * tau, -self.torque_limits, self.torque_limits)
+            return mjx.step(model, data.replace(ctrl=tau)), tau
+
+        data, torques = jax.lax.scan(substep, data, jnp.arange(c.decimation))
+        torque = torques[-1]  # (12,) N m, the last substep's, as legged_gym's rewards use
+
+        # --- rewards (Table 2)
+        kin = self._kinematics(data)
+        joint_acc = (kin["qd"] - info["last_joint_vel"]) / c.dt
+        command = info["command"]
+        raw = {
+            "tracking_lin_vel": rewards.tracking_lin_vel(kin["lin_vel"][:2], command[:2]),
+            "tracking_ang_vel": rewards.tracking_ang_vel(kin["ang_vel"][2], command[2]),
+            "lin_vel_z": rewards.lin_vel_z(kin["lin_vel"][2]),
+            "ang_vel_xy": rewards.ang_vel_xy(kin["ang_vel"][:2]),
+            "joint_power": rewards.joint_power(torque, kin["qd"]),
+            "joint_power_distribution": rewards.joint_power_distribution(torque, kin["qd"]),
+            "joint_acc": rewards.joint_acc(joint_acc),
+            "action_rate": rewards.action_rate(action, info["last_action"]),
+            "smoothness": rewards.smoothness(action, info["last_action"], info["last_last_action"]),
+            "joint_pos_limits": rewards.outside_limits(
+                kin["q"], self.soft_joint_pos_limits[:, 0], self.soft_joint_pos_limits[:, 1]),
+            "joint_vel_limits": rewards.outside_limits(
+                kin["qd"], -self.soft_joint_vel_limit, self.soft_joint_vel_limit),
+            "torque_limits": rewards.outside_limits(
+                torque, -self.soft_torque_limit, self.soft_torque_limit),
+            "orientation": rewards.orientation(kin["gravity"][:2]),
+            "base_height": rewards.base_height(kin["height"], c.base_height_target),
+        }
+        # legged_gym convention: each term is multiplied by its scale and by the control dt.
+        contributions = {name: REWARD_SCALES[name] * c.dt * raw[name] for name in raw}
+        reward = sum(contributions.values())
+        task_reward = sum(TASK_REWARD_SCALES[name] * raw[name] for name in TASK_REWARD_SCALES)
+        cost = jnp.maximum(self.R_task_max - task_reward, 0.0)
+
+        # --- termination: fall, or time-out (truncation, which the learner bootstraps)
+        rot = kin["rot"]
+        roll = jnp.arctan2(rot[2, 1], rot[2, 2])
+        pitch = jnp.arcsin(jnp.clip(-rot[2, 0], -1.0, 1.0))
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        fell = (
+            self._fall_contact(data)
+            | (jnp.abs(roll) > c.max_roll)
+            | (jnp.abs(pitch) > c.max_pitch)
+            | (kin["height"] < c.min_base_height)
+            | ~finite
+        )
+        episode_step = info["episode_step"] + 1
+        timeout = episode_step >= self.episode_steps
+        done = fell | timeout
+
+        # --- commands: resampled every command_resample_s
+        resample = (episode_step % self.command_resample_steps) == 0
+        command = jnp.where(resample, self._sample_command(k_cmd), command)
+
+        obs, history = self._observe(
+            kin, command, action, force, params, data, info["obs_history"], k_noise)
+        obs = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), obs)
+        info.update(
+            rng=rng,
+            command=command,
+            disturbance=force,
+            episode_step=episode_step,
+            last_action=action,
+            last_last_action=info["last_action"],
+            last_joint_vel=kin["qd"],
+            obs_history=history,
+            task_reward=task_reward,
+            cost=cost,
+            truncation=(timeout & ~fell).astype(jnp.float32),
+            fell=fell.astype(jnp.float32),
+        )
+        return state.replace(
+            pipeline_state=data,
+            obs=obs,
+            reward=jnp.where(finite, reward, 0.0),
+            done=done.astype(jnp.float32),
+            metrics=contributions,
+            info=info,
+        )

@@ -1,0 +1,109 @@
+"""Domain randomisation, resampled every episode (paper Section 4.4 and Table 3).
+
+Table 3 gives: ground friction [0.2, 2.75], ground restitution [0, 1], joint Kp x[0.8, 1.2],
+joint Kd x[0.8, 1.2], initial joint positions x[0.5, 1.5] of nominal. The text also names motor
+strength and system delay without ranges; this repo uses motor strength x[0.9, 1.1] per joint
+and a delay of 0 to 4 physics substeps (0 to 20 ms, up to one control step) before a new
+joint target takes effect.
+
+Friction and restitution are model fields. Instead of building one model per environment
+(MuJoCo Playground's vmapped model with in_axes), each episode's values live in
+`state.info["randomisation"]` and the env writes them into the floor geom of its model at every
+step; under vmap this gives each environment its own model, and it lets values change at each
+reset, as the paper randomises "in each episode". The floor geom has priority 1, so its
+friction and solref alone define the foot contacts.
+
+Restitution: MuJoCo has no restitution coefficient; a soft contact is a damped spring. The
+floor's solref is set in MuJoCo's direct form (-stiffness, -damping) with the stiffness of the
+default timeconst (0.02 s) and damping 2 zeta / timeconst, and zeta is chosen from a table
+measured in MuJoCo itself: a foot-sized sphere (r = 0.0265 m) dropped at 1 m/s on the hfield,
+at this repo's solver settings (dt 5 ms, implicitfast, pyramidal), bounces back at e times its
+impact speed. At dt 5 ms the most damped contact still bounces at e = 0.075, so restitutions
+below that act as 0.075; tests/test_randomisation.py measures the bounce again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+CONTACT_TIMECONST = 0.02  # s, MuJoCo's default solref timeconst
+# (damping ratio zeta, measured restitution e) of the floor contact; see the module docstring.
+RESTITUTION_TABLE = jnp.array([
+    [0.0, 1.056], [0.05, 0.900], [0.1, 0.789], [0.2, 0.607], [0.3, 0.477], [0.4, 0.386],
+    [0.5, 0.315], [0.6, 0.262], [0.7, 0.220], [0.8, 0.187], [1.0, 0.139], [1.2, 0.107],
+    [1.5, 0.075],
+])
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomisationConfig:
+    """Ranges (min, max). Multipliers are relative to the nominal value."""
+
+    friction: tuple[float, float] = (0.2, 2.75)
+    restitution: tuple[float, float] = (0.0, 1.0)
+    kp_factor: tuple[float, float] = (0.8, 1.2)
+    kd_factor: tuple[float, float] = (0.8, 1.2)
+    initial_joint_factor: tuple[float, float] = (0.5, 1.5)
+    motor_strength: tuple[float, float] = (0.9, 1.1)
+    delay_substeps: tuple[int, int] = (0, 4)  # inclusive, physics substeps of 5 ms
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            lo, hi = getattr(self, field.name)
+            if lo > hi:
+                raise ValueError(f"randomisation.{field.name}: min {lo} > max {hi}")
+            if lo < 0:
+                raise ValueError(f"randomisation.{field.name}: negative value {lo}")
+        if self.restitution[1] > 1.0:
+            raise ValueError(f"randomisation.restitution: max {self.restitution[1]} > 1")
+
+
+def nominal_params(num_joints: int) -> dict:
+    """The values used when randomisation is off."""
+    return {
+        "friction": jnp.float32(1.0),
+        "restitution": jnp.float32(0.0),
+        "kp_factor": jnp.float32(1.0),
+        "kd_factor": jnp.float32(1.0),
+        "motor_strength": jnp.ones((num_joints,), jnp.float32),
+        "delay_substeps": jnp.int32(0),
+    }
+
+
+def sample_params(rng: jax.Array, config: RandomisationConfig, num_joints: int) -> dict:
+    """One episode's physical parameters (the initial joint factor is drawn by the env)."""
+    keys = jax.random.split(rng, 6)
+
+    def uniform(key, bounds, shape=()):
+        return jax.random.uniform(key, shape, jnp.float32, bounds[0], bounds[1])
+
+    return {
+        "friction": uniform(keys[0], config.friction),
+        "restitution": uniform(keys[1], config.restitution),
+        "kp_factor": uniform(keys[2], config.kp_factor),
+        "kd_factor": uniform(keys[3], config.kd_factor),
+        "motor_strength": uniform(keys[4], config.motor_strength, (num_joints,)),
+        "delay_substeps": jax.random.randint(
+            keys[5], (), config.delay_substeps[0], config.delay_substeps[1] + 1, jnp.int32
+        ),
+    }
+
+
+def restitution_to_solref(restitution: jnp.ndarray) -> jnp.ndarray:
+    """Direct-form solref (-stiffness, -damping) whose bounce has this restitution (see top)."""
+    e = jnp.clip(restitution, RESTITUTION_TABLE[-1, 1], 1.0)
+    # The table's e falls as zeta rises; jnp.interp wants increasing x, so read it reversed.
+    zeta = jnp.interp(e, RESTITUTION_TABLE[::-1, 1], RESTITUTION_TABLE[::-1, 0])
+    stiffness = 1.0 / CONTACT_TIMECONST**2
+    damping = 2.0 * zeta / CONTACT_TIMECONST
+    return jnp.stack([jnp.full_like(zeta, -stiffness), -damping])
+
+
+def apply_to_model(model, params: dict, floor_geom_id: int):
+    """The MJX model with this episode's floor friction and restitution."""
+    friction = model.geom_friction.at[floor_geom_id, 0].set(params["friction"])
+    solref = model.geom_solref.at[floor_geom_id].set(restitution_to_solref(params["restitution"]))
+    return model.replace(geom_friction=friction, geom_solref=solref)
