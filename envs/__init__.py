@@ -1,7 +1,15 @@
 """What the training, attack and evaluation scripts share: robot envs, terrains, reward terms,
 domain randomisation and the external-force interface (see envs/disturbance.py)."""
 
-from envs.aliengo import AliengoConfig, AliengoEnv
-from envs.randomisation import RandomisationConfig
+import contextlib
+import io
+
+# mujoco.mjx prints "Failed to import warp" on import when its GPU-only Warp backend is
+# absent (always, on a CPU install); keep that out of every script's output.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
+
+from envs.aliengo import AliengoConfig, AliengoEnv  # noqa: E402
+from envs.randomisation import RandomisationConfig  # noqa: E402
 
 __all__ = ["AliengoConfig", "AliengoEnv", "RandomisationConfig"]

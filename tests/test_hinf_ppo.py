@@ -1,0 +1,325 @@
+"""hinf_ppo_aliengo.py: advantage estimation, the H-infinity pieces against hand values, a
+disturber that learns, and the script end to end (all variants, checkpoint, resume,
+determinism, NaN and bad input)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import hinf_ppo_aliengo as hp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# ------------------------------------------------------------------------------- GAE
+
+
+def gae_reference(rewards, values, next_values, dones, gamma, lam):
+    """A_t = sum_k (gamma lam)^k delta_t+k up to and including the step that ends the episode."""
+    T, N = rewards.shape
+    advantages = np.zeros((T, N))
+    for n in range(N):
+        for t in range(T):
+            total, weight = 0.0, 1.0
+            for k in range(t, T):
+                delta = rewards[k, n] + gamma * next_values[k, n] - values[k, n]
+                total += weight * delta
+                if dones[k, n]:
+                    break
+                weight *= gamma * lam
+            advantages[t, n] = total
+    return advantages
+
+
+def test_gae_matches_a_python_loop_with_falls_and_time_outs():
+    rng = np.random.default_rng(0)
+    T, N = 9, 4
+    rewards = rng.normal(size=(T, N))
+    values = rng.normal(size=(T, N))
+    dones = np.zeros((T, N))
+    dones[3, 0] = dones[6, 1] = dones[2, 2] = dones[7, 2] = 1.0
+    fell = np.zeros((T, N))
+    fell[3, 0] = fell[7, 2] = 1.0  # the others are time-outs: they bootstrap
+    final_values = rng.normal(size=(T, N))  # V of each step's own successor state
+    next_values = final_values * (1.0 - fell)
+    adv, returns = hp.gae(*map(jnp.asarray, (rewards, values, next_values, dones)), 0.99, 0.95)
+    expected = gae_reference(rewards, values, next_values, dones, 0.99, 0.95)
+    np.testing.assert_allclose(np.asarray(adv), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(returns), expected + values, rtol=1e-5, atol=1e-5)
+    # a fall: A = r - V(s); a time-out: A = r + gamma V(s_final) - V(s)
+    assert float(adv[3, 0]) == pytest.approx(rewards[3, 0] - values[3, 0], rel=1e-5)
+    assert float(adv[6, 1]) == pytest.approx(
+        rewards[6, 1] + 0.99 * final_values[6, 1] - values[6, 1], rel=1e-5)
+    # the same function serves the cost
+    cost_adv, _ = hp.gae(*map(jnp.asarray, (rewards**2, values, next_values, dones)), 0.9, 0.95)
+    np.testing.assert_allclose(
+        np.asarray(cost_adv), gae_reference(rewards**2, values, next_values, dones, 0.9, 0.95),
+        rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------- H-infinity
+
+
+def test_hinf_term_and_its_clipped_surrogate_by_hand():
+    h = hp.hinf_term(eta=2.0, force_norm=jnp.array([0.5, 0.1]), cost=jnp.array([0.3, 1.0]),
+                     cost_value=jnp.array([1.0, 2.0]), next_cost_value=jnp.array([0.8, 0.0]))
+    # 2 x 0.5 - 0.3 + 1.0 - 0.8 = 0.9;  2 x 0.1 - 1.0 + 2.0 - 0.0 = 1.2
+    np.testing.assert_allclose(np.asarray(h), [0.9, 1.2], rtol=1e-6)
+    # ratios 1.5 and 0.5 clip to 1.2 and 0.8: mean(min(1.35, 1.08), min(0.6, 0.96)) = 0.84
+    l_hinf = hp.hinf_loss(jnp.array([1.5, 0.5]), h, 0.2)
+    assert float(l_hinf) == pytest.approx(0.84, rel=1e-6)
+    # at ratio 1 the surrogate is the plain mean of h_t (what the dual step uses)
+    assert float(hp.hinf_loss(jnp.ones(2), h, 0.2)) == pytest.approx(1.05, rel=1e-6)
+
+
+def test_lambda_dual_step_and_it_never_goes_negative():
+    assert float(hp.dual_update(1.0, 0.5, 0.1)) == pytest.approx(0.95)  # constraint holds
+    assert float(hp.dual_update(1.0, -1.0, 0.1)) == pytest.approx(1.1)  # violated: grows
+    assert float(hp.dual_update(1.0, 20.0, 0.1)) == 0.0  # clipped at zero
+
+
+def test_eta_moves_towards_cost_over_force_and_skips_without_force():
+    eta, skipped = hp.eta_update(1.0, cost_sum=30.0, force_norm_sum=10.0, num_steps=100,
+                                 min_mean_force_norm=1e-3)
+    assert float(eta) == pytest.approx(0.9 * 1.0 + 0.1 * 3.0) and not bool(skipped)
+    eta, skipped = hp.eta_update(1.0, 30.0, 0.0, 100, 1e-3)
+    assert float(eta) == 1.0 and bool(skipped)
+    # repeated updates converge to sum(C) / sum(||d||)
+    eta = 1.0
+    for _ in range(100):
+        eta, _ = hp.eta_update(eta, 30.0, 10.0, 100, 1e-3)
+    assert float(eta) == pytest.approx(3.0, rel=1e-3)
+
+
+def tiny_loss_inputs(hinf):
+    args = hp.Args(actor_hidden=(8,), critic_hidden=(8,), hinf_loss=hinf, num_envs=4,
+                   num_minibatches=1)
+    env_sizes = {"state": 6, "privileged_state": 5}
+
+    class Env:  # just what make_networks reads
+        action_size = 2
+
+    networks = hp.make_networks(args, Env())
+    actor, critic, cost_critic, _ = networks
+    k = jax.random.split(jax.random.PRNGKey(0), 8)
+    params = {"actor": actor.init(k[0], jnp.zeros((1, 6))),
+              "critic": critic.init(k[1], jnp.zeros((1, 5))),
+              "cost_critic": cost_critic.init(k[2], jnp.zeros((1, 5)))}
+    B = 16
+    batch = {
+        "obs": jax.random.normal(k[3], (B, 6)), "privileged_obs": jax.random.normal(k[4], (B, 5)),
+        "action": jax.random.normal(k[5], (B, 2)), "log_prob": -2.0 * jnp.ones(B),
+        "action_mean": jnp.zeros((B, 2)), "action_log_std": jnp.zeros((B, 2)),
+        "value": jnp.zeros(B), "return": jnp.ones(B), "advantage": jax.random.normal(k[6], (B,)),
+        "cost_value": jnp.zeros(B), "cost_return": jnp.ones(B), "h": jax.random.normal(k[7], (B,)),
+    }
+    stats = (hp.RunningStats.create(env_sizes["state"]),
+             hp.RunningStats.create(env_sizes["privileged_state"]))
+    return params, batch, networks, stats, args
+
+
+def test_hinf_term_is_absent_with_no_hinf_loss():
+    def loss(hinf, lam):
+        params, batch, networks, stats, args = tiny_loss_inputs(hinf)
+        return float(hp.actor_critic_loss(params, batch, networks, stats, lam, args)[0])
+
+    assert loss(False, 0.0) == loss(False, 100.0)
+    assert loss(True, 0.0) != pytest.approx(loss(True, 100.0))
+
+
+def test_disturber_learns_to_push_towards_the_costly_direction():
+    """Toy cost C = 1 + f_x (f in units of max force): a few PPO updates of the disturber
+    move its mean force towards +x."""
+    args = hp.Args(critic_hidden=(32,), disturber_init_std=0.3)
+    net = hp.GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std)
+    rng = jax.random.PRNGKey(0)
+    obs = jax.random.normal(rng, (256, 5))
+    params = net.init(rng, obs[:1])
+    optimiser = hp.make_optimiser(1.0)(learning_rate=3e-3)
+    opt_state = optimiser.init(params)
+    stats = hp.RunningStats.create(5)
+    eta = 0.2
+
+    def mean_force_x(params):
+        mean, _ = net.apply(params, obs)
+        return float(jnp.mean(mean[:, 0]))
+
+    @jax.jit
+    def iteration(params, opt_state, rng):
+        mean, log_std = net.apply(params, obs)
+        sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        force = hp.disturbance.clip_force_norm(sample, 1.0)
+        cost = 1.0 + force[:, 0]
+        batch = {"privileged_obs": obs, "disturber_sample": sample,
+                 "disturber_log_prob": hp.gaussian_log_prob(sample, mean, log_std),
+                 "disturber_advantage": hp.disturber_advantage(
+                     cost, jnp.linalg.norm(force, axis=-1), eta)}
+        for _ in range(4):
+            grads, _ = jax.grad(hp.disturber_loss, has_aux=True)(params, batch, net, stats, args)
+            updates, opt_state = optimiser.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+        return params, opt_state
+
+    before = mean_force_x(params)
+    for i in range(15):
+        params, opt_state = iteration(params, opt_state, jax.random.PRNGKey(i + 1))
+    after = mean_force_x(params)
+    assert abs(before) < 0.05
+    assert after > 0.3
+
+
+# ------------------------------------------------------------------------------- end to end
+
+TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
+            actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1)
+TIMING_KEYS = {"steps_per_s", "iteration_s"}
+
+
+def tiny(name, iterations=2, **overrides):
+    return hp.Args(**{**TINY, "run_name": name, "iterations": iterations, **overrides})
+
+
+def read_log(run_name):
+    with open(os.path.join("runs", run_name, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def comparable(record):
+    return {k: v for k, v in record.items() if k not in TIMING_KEYS}
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("runs")
+    old = os.getcwd()
+    os.chdir(path)
+    yield path
+    os.chdir(old)
+
+
+VARIANT_FLAGS = {
+    "ours": {"variant": "ours"},
+    "ours-no-hinf": {"variant": "ours-no-hinf"},
+    "ours-no-disturber": {"variant": "ours-no-disturber"},
+    "baseline": {"variant": "baseline"},
+    "uniform": {"disturber": "uniform", "hinf_loss": False},
+}
+
+
+@pytest.mark.parametrize("name", list(VARIANT_FLAGS))
+def test_each_variant_trains_checkpoints_and_resumes(workdir, name):
+    hp.main(tiny(name, **VARIANT_FLAGS[name]))
+    checkpoint = os.path.join("runs", name, "checkpoint.npz")
+    policy = os.path.join("runs", name, "policy.npz")
+    assert os.path.isfile(checkpoint) and os.path.isfile(policy)
+    with np.load(policy, allow_pickle=False) as data:
+        meta = json.loads(str(data["__meta__"]))
+        assert meta["iteration"] == 2 and data["obs_mean"].shape == (270,)
+    log = read_log(name)
+    assert [r["iteration"] for r in log] == [1, 2]
+    disturber, hinf = hp.VARIANTS.get(name, ("uniform", False))
+    forces = [r["force_N"] for r in log]
+    if disturber == "curriculum":  # bound = 100 N x iteration / 2: 0 N, then up to 50 N
+        assert forces[0] == 0.0 and 0.0 < forces[1] <= 50.0
+    else:
+        assert all(f > 1.0 for f in forces)
+    lambdas = [r["lam"] for r in log]
+    assert (lambdas[-1] != 1.0) == hinf  # lambda moves only with the H-infinity loss
+
+    hp.main(hp.Args(resume=checkpoint, iterations=3))
+    assert [r["iteration"] for r in read_log(name)] == [1, 2, 3]
+
+
+def test_same_seed_same_metrics_and_resume_matches_an_uninterrupted_run(workdir):
+    hp.main(tiny("straight_a", iterations=3, variant="ours"))
+    hp.main(tiny("straight_b", iterations=3, variant="ours"))
+    a, b = read_log("straight_a"), read_log("straight_b")
+    assert [comparable(r) for r in a] == [comparable(r) for r in b]
+    if not os.path.isfile(os.path.join("runs", "ours", "checkpoint.npz")):
+        hp.main(tiny("ours", variant="ours"))
+        hp.main(hp.Args(resume=os.path.join("runs", "ours", "checkpoint.npz"), iterations=3))
+    resumed = read_log("ours")[-1]  # iteration 3 after a resume at 2
+    assert comparable(resumed) == comparable(a[-1])
+    other_seed = tiny("other_seed", iterations=1, variant="ours", seed=2)
+    hp.main(other_seed)
+    assert comparable(read_log("other_seed")[0]) != comparable(a[0])
+
+
+def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir, monkeypatch):
+    real_make_train_step = hp.make_train_step
+
+    def make_failing_train_step(*a):
+        step = real_make_train_step(*a)
+
+        def failing(ts):
+            ts, metrics = step(ts)
+            if int(ts.iteration) == 2:
+                metrics = dict(metrics, finite=jnp.array(False))
+            return ts, metrics
+
+        return failing
+
+    monkeypatch.setattr(hp, "make_train_step", make_failing_train_step)
+    with pytest.raises(FloatingPointError, match="iteration 2"):
+        hp.main(tiny("nan_run", iterations=3, variant="ours"))
+    with np.load(os.path.join("runs", "nan_run", "checkpoint.npz"), allow_pickle=False) as data:
+        assert int(data[".iteration"]) == 1
+
+
+def test_bad_input_is_one_clear_line(workdir):
+    def error_of(**overrides):
+        with pytest.raises(hp.UserError) as info:
+            hp.validate(hp.Args(**{**TINY, **overrides}))
+        return str(info.value)
+
+    assert "--eta" in error_of(eta=0.0)
+    assert "--eta" in error_of(eta=-1.0)
+    assert "--max-force" in error_of(max_force=-5.0)
+    assert "--num-envs" in error_of(num_envs=9)
+    assert "--variant" in error_of(variant="best")
+    assert "--disturber" in error_of(disturber="wind")
+    with open("corrupt.npz", "wb") as f:
+        f.write(b"not a checkpoint")
+    with pytest.raises(hp.UserError, match="not a checkpoint"):
+        hp.main(hp.Args(resume="corrupt.npz"))
+    with pytest.raises(hp.UserError, match="no checkpoint"):
+        hp.main(hp.Args(resume="missing.npz"))
+
+    # and the command line turns them into one line on stderr, exit code 2
+    for flags in (["--eta", "0"], ["--resume", "corrupt.npz"]):
+        result = subprocess.run([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"),
+                                 *flags], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2
+        assert result.stderr.strip().startswith("error:") and len(result.stderr.strip().splitlines()) == 1
+        assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_sigterm_saves_a_checkpoint_before_exit(workdir):
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(REPO, ".jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1", TF_CPP_MIN_LOG_LEVEL="3")
+    flags = []
+    for key, value in {**TINY, "variant": "ours", "iterations": 1000, "save_every": 1000,
+                       "run_name": "sigterm"}.items():
+        values = value if isinstance(value, tuple) else (value,)
+        flags += ["--" + key.replace("_", "-"), *map(str, values)]
+    process = subprocess.Popen([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"), *flags],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        for line in process.stdout:
+            if line.startswith("it "):
+                break
+        process.send_signal(signal.SIGTERM)
+        output = process.communicate(timeout=120)[0]
+    finally:
+        process.kill()
+    assert process.returncode == 0, output
+    assert "checkpoint saved" in output
+    with np.load(os.path.join("runs", "sigterm", "checkpoint.npz"), allow_pickle=False) as data:
+        assert 1 <= int(data[".iteration"]) < 1000
