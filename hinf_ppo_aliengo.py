@@ -94,8 +94,11 @@ class Args:
     """weight of the value losses (V and V_cost)"""
     max_grad_norm: float = 1.0
     """global gradient-norm clip"""
-    init_action_std: float = 1.0
-    """initial standard deviation of the actor's Gaussian"""
+    init_action_std: float = 0.5
+    """initial standard deviation of the actor's Gaussian. Not rsl_rl's 1.0: with the Aliengo's
+    action scale 0.5 and Kp 40 that saturates a motor nearly every step, Table 2's torque-limit
+    term then zeroes every clipped reward, and nothing is learned (measured: reward 0.0 for
+    60 iterations at 64 envs)"""
     actor_hidden: tuple[int, ...] = (512, 256, 128)
     """hidden layers of the actor (ELU)"""
     critic_hidden: tuple[int, ...] = (512, 256, 128)
@@ -437,7 +440,7 @@ def rollout(args, batched_env, networks, ts: TrainState):
         episode_return = episode_return + finished.reward
         episode_length = episode_length + 1
         ended = (finished.done, episode_return, episode_length, finished.info["fell"],
-                 finished.info["task_reward"])
+                 finished.info["task_reward"], finished.metrics)
         episode_return = episode_return * (1.0 - finished.done)
         episode_length = episode_length * (1.0 - finished.done)
         return (next_state, episode_return, episode_length, rng), (transition, ended)
@@ -672,7 +675,7 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
     def train_step(ts: TrainState):
         ts, transitions, ended = rollout(args, batched_env, networks, ts)
         ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
-        done, episode_return, episode_length, fell, task_reward = ended
+        done, episode_return, episode_length, fell, task_reward, reward_terms = ended
         episodes = jnp.sum(done)
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
@@ -694,6 +697,9 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
             learning_rate=ts.learning_rate,
             finite=finite & jnp.isfinite(metrics["value_loss"]),
         )
+        # each Table 2 term's mean contribution per step (scale x dt x term)
+        metrics.update({f"reward_terms/{name}": jnp.mean(value)
+                        for name, value in reward_terms.items()})
         return ts.replace(iteration=ts.iteration + 1), metrics
 
     return jax.jit(train_step, donate_argnums=0)

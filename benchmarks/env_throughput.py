@@ -21,9 +21,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from mujoco import mjx  # noqa: E402
-
 from envs import AliengoConfig, AliengoEnv, disturbance  # noqa: E402
+from envs.aliengo import mjx  # noqa: E402  (imported quietly by envs)
 
 
 def timed(fn, state, repeats: int):

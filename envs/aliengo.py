@@ -21,7 +21,8 @@ What a step does (50 Hz policy, 4 physics substeps of 5 ms):
   cost               R_task_max - task_reward, in [0, R_task_max]
   truncation         1.0 when the episode ended by time-out (bootstrap from the last state)
   fell               1.0 when it ended by a fall (no bootstrap)
-`state.metrics` holds every reward term's contribution (scale * dt * raw term) by name.
+`state.metrics` holds every reward term's contribution (scale * dt * raw term) by name; the
+reward is their sum, clipped at zero with `only_positive_rewards` (the default).
 """
 
 from __future__ import annotations
@@ -127,14 +128,21 @@ class AliengoConfig:
     max_force: float = 100.0  # N, the norm of info["disturbance"] is clipped to this
     obs_noise: float = 1.0  # multiplies the per-term noise amplitudes; 0 turns noise off
     history_length: int = 6  # proprioceptive frames stacked in the actor observation
+    # Clip each step's total reward at zero, legged_gym's only_positive_rewards (its default,
+    # and the lab's). Without it, Table 2's penalties outweigh the tracking terms early on, a
+    # fall ends the episode without a penalty, and the policy learns to fall: measured here,
+    # 64 envs, no disturber, the mean episode fell from 0.5 s to 0.2 s in 45 iterations.
+    only_positive_rewards: bool = True
     action_scale: float = 0.5
     action_clip: float = 10.0  # actions are clipped to [-action_clip, action_clip]
     kp: float = KP_NOMINAL
     kd: float = KD_NOMINAL
     base_height_target: float = 0.33  # m above the ground; the measured nominal standing height
-    # The limit terms count a joint when it leaves this fraction of its range (centred), of
-    # its velocity limit or of its torque limit (legged_gym's soft_dof_pos_limit).
-    soft_limit_fraction: float = 0.9
+    # The joint position limit term counts a joint outside this fraction of its range, centred
+    # (legged_gym's soft_dof_pos_limit: the simulator enforces the hard stop itself). The
+    # velocity and torque terms use the motors' own limits; applied torques are clipped to
+    # them, so the torque term counts saturated motors.
+    joint_pos_soft_limit: float = 0.9
     # Fall detection: trunk or thigh boxes touching the ground, |roll| or |pitch| above these,
     # or the base lower than min_base_height above the ground.
     max_roll: float = 0.8  # rad
@@ -157,7 +165,7 @@ class AliengoConfig:
         if self.max_force < 0:
             raise ValueError(f"max_force: must be >= 0 N, got {self.max_force}")
         positive = ("command_resample_s", "episode_length_s", "action_scale", "action_clip",
-                    "kp", "sim_dt", "soft_limit_fraction", "max_roll", "max_pitch")
+                    "kp", "sim_dt", "joint_pos_soft_limit", "max_roll", "max_pitch")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
@@ -236,10 +244,8 @@ class AliengoEnv(Env):
         self.default_joint_pos = jnp.asarray(DEFAULT_JOINT_POS)
 
         middle = self.joint_range.mean(axis=1)
-        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.soft_limit_fraction
+        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.joint_pos_soft_limit
         self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
-        self.soft_joint_vel_limit = jnp.asarray(JOINT_VEL_LIMITS * config.soft_limit_fraction)
-        self.soft_torque_limit = jnp.asarray(self.torque_limits * config.soft_limit_fraction)
 
         self.heights = jnp.asarray(self.heightfield.heights)
         self.episode_steps = int(round(config.episode_length_s / config.dt))
@@ -457,15 +463,17 @@ class AliengoEnv(Env):
             "joint_pos_limits": rewards.outside_limits(
                 kin["q"], self.soft_joint_pos_limits[:, 0], self.soft_joint_pos_limits[:, 1]),
             "joint_vel_limits": rewards.outside_limits(
-                kin["qd"], -self.soft_joint_vel_limit, self.soft_joint_vel_limit),
+                kin["qd"], -JOINT_VEL_LIMITS, JOINT_VEL_LIMITS),
             "torque_limits": rewards.outside_limits(
-                torque, -self.soft_torque_limit, self.soft_torque_limit),
+                torque, -self.torque_limits, self.torque_limits),
             "orientation": rewards.orientation(kin["gravity"][:2]),
             "base_height": rewards.base_height(kin["height"], c.base_height_target),
         }
         # legged_gym convention: each term is multiplied by its scale and by the control dt.
         contributions = {name: REWARD_SCALES[name] * c.dt * raw[name] for name in raw}
         reward = sum(contributions.values())
+        if c.only_positive_rewards:
+            reward = jnp.maximum(reward, 0.0)
         task_reward = sum(TASK_REWARD_SCALES[name] * raw[name] for name in TASK_REWARD_SCALES)
         cost = jnp.maximum(self.R_task_max - task_reward, 0.0)
 

@@ -13,6 +13,13 @@ step; under vmap this gives each environment its own model, and it lets values c
 reset, as the paper randomises "in each episode". The floor geom has priority 1, so its
 friction and solref alone define the foot contacts.
 
+Friction and pyramidal cones: MuJoCo regularises each pyramidal-cone contact row by
+(1 + mu^2) 2 mu^2 / impratio, so the normal contact grows softer with mu^2: measured with this
+model standing still at zero action, mu = 2.5 let the feet sink 20 cm into the floor and the
+robot collapse (elliptic cones do not, but cost 2.5x here). The env therefore sets impratio per
+episode to max(1, (1 + mu^2) 2 mu^2 / 4), which keeps the rows as stiff as at mu = 1 for every
+mu >= 1, and leaves MuJoCo's default (impratio 1) below.
+
 Restitution: MuJoCo has no restitution coefficient; a soft contact is a damped spring. The
 floor's solref is set in MuJoCo's direct form (-stiffness, -damping) with the stiffness of the
 default timeconst (0.02 s) and damping 2 zeta / timeconst, and zeta is chosen from a table
@@ -102,8 +109,14 @@ def restitution_to_solref(restitution: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([jnp.full_like(zeta, -stiffness), -damping])
 
 
+def pyramidal_impratio(friction: jnp.ndarray) -> jnp.ndarray:
+    """impratio that keeps pyramidal contact rows as stiff as at friction 1 (see top)."""
+    return jnp.maximum(1.0, (1.0 + friction**2) * 2.0 * friction**2 / 4.0)
+
+
 def apply_to_model(model, params: dict, floor_geom_id: int):
     """The MJX model with this episode's floor friction and restitution."""
     friction = model.geom_friction.at[floor_geom_id, 0].set(params["friction"])
     solref = model.geom_solref.at[floor_geom_id].set(restitution_to_solref(params["restitution"]))
-    return model.replace(geom_friction=friction, geom_solref=solref)
+    opt = model.opt.replace(impratio=pyramidal_impratio(params["friction"]))
+    return model.replace(geom_friction=friction, geom_solref=solref, opt=opt)

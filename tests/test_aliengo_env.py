@@ -109,11 +109,19 @@ def test_rewards_match_hand_computation_on_a_real_step(nominal):
     for name, raw in hand.items():
         assert float(s2.metrics[name]) == pytest.approx(REWARD_SCALES[name] * dt * raw, rel=2e-3,
                                                         abs=1e-9), name
-    assert float(s2.reward) == pytest.approx(sum(float(v) for v in s2.metrics.values()), rel=1e-5)
+    total = sum(float(v) for v in s2.metrics.values())
+    assert float(s2.reward) == pytest.approx(max(total, 0.0), rel=1e-5, abs=1e-9)
     task = hand["tracking_lin_vel"] + 0.5 * hand["tracking_ang_vel"]
     assert float(s2.info["task_reward"]) == pytest.approx(task, rel=2e-3)
     assert float(s2.info["R_task_max"]) == R_TASK_MAX == 1.5
     assert float(s2.info["cost"]) == pytest.approx(1.5 - task, rel=2e-3, abs=1e-6)
+
+
+def test_torque_limit_term_counts_saturated_motors(nominal):
+    state = nominal.reset(jax.random.PRNGKey(0))
+    # targets 5 rad away: Kp x 5 = 200 N m >> 35-44 N m, so all 12 motors saturate
+    state = nominal.step(state, jnp.full(12, 10.0))
+    assert float(state.metrics["torque_limits"]) == pytest.approx(-5.0 * nominal.env.dt * 12)
 
 
 def test_time_out_is_a_truncation_and_a_fall_is_not(nominal):

@@ -78,6 +78,22 @@ def test_friction_is_applied_to_the_floor_contact(nominal):
     assert float(model.geom_friction[env.floor_geom_id, 0]) == pytest.approx(0.7)
 
 
+@pytest.mark.parametrize("friction", [0.2, 2.75])
+def test_feet_rest_on_the_floor_at_both_ends_of_the_friction_range(nominal, friction):
+    """Pyramidal cones soften the normal contact with mu^2; the per-episode impratio keeps
+    the feet on the floor at mu = 2.75 (uncompensated they sink about 20 cm and it falls)."""
+    env = nominal.env
+    state = nominal.reset(jax.random.PRNGKey(0))
+    state = with_info(state, randomisation=dict(state.info["randomisation"],
+                                                friction=jnp.float32(friction)))
+    for _ in range(50):
+        state = nominal.step(state, jnp.zeros(12))
+    feet_z = np.asarray(state.pipeline_state.geom_xpos[env.foot_geom_ids, 2])
+    np.testing.assert_allclose(feet_z, env.foot_radius, atol=0.005)
+    assert float(state.pipeline_state.qpos[2]) == pytest.approx(0.33, abs=0.015)
+    assert float(randomisation.pyramidal_impratio(jnp.float32(1.0))) == 1.0
+
+
 BOUNCE_XML = """
 <mujoco>
   <option timestep="0.005" integrator="implicitfast" cone="pyramidal" iterations="4"
