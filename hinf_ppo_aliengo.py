@@ -331,7 +331,6 @@ class Transition(NamedTuple):
     force_norm: jnp.ndarray  # (N,) ||d_t|| = |force| / max_force, in [0, 1]
     disturber_sample: jnp.ndarray  # (N, 3) the disturber's Gaussian sample (units of max force)
     disturber_log_prob: jnp.ndarray  # (N,) log d_old(sample|s)
-    disturber_mean: jnp.ndarray  # (N, 3)
 
 
 @struct.dataclass
@@ -368,8 +367,8 @@ def make_optimiser(max_grad_norm):
 
 
 def disturbance_force(args, disturber_net, disturber_params, privileged_n, iteration, rng):
-    """The force for the coming step, by disturber mode. Returns (force (N, 3) N, sample,
-    log prob, mean); the last three are zeros unless the disturber is learned."""
+    """The force for the coming step, by disturber mode. Returns (force (N, 3) N, the
+    disturber's sample, its log prob); the last two are zeros unless the disturber is learned."""
     num_envs = privileged_n.shape[0]
     zeros3, zeros = jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
     if args.disturber == "learned":
@@ -377,15 +376,14 @@ def disturbance_force(args, disturber_net, disturber_params, privileged_n, itera
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         log_prob = gaussian_log_prob(sample, mean, log_std)
         force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
-        return force, sample, log_prob, mean
+        return force, sample, log_prob
     if args.disturber == "curriculum":
         # upper bound grows linearly from 0 to max_force over the run; direction uniform
         bound = args.max_force * jnp.minimum(1.0, iteration / args.iterations)
-        return disturbance.uniform_force(rng, bound, (num_envs,)), zeros3, zeros, zeros3
+        return disturbance.uniform_force(rng, bound, (num_envs,)), zeros3, zeros
     if args.disturber == "uniform":
-        force = disturbance.uniform_force(rng, args.max_force, (num_envs,))
-        return force, zeros3, zeros, zeros3
-    return zeros3, zeros3, zeros, zeros3
+        return disturbance.uniform_force(rng, args.max_force, (num_envs,)), zeros3, zeros
+    return zeros3, zeros3, zeros
 
 
 def rollout(args, batched_env, networks, ts: TrainState):
@@ -402,7 +400,7 @@ def rollout(args, batched_env, networks, ts: TrainState):
         privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
         mean, log_std = actor.apply(ts.params["actor"], obs_n)
         action = mean + jnp.exp(log_std) * jax.random.normal(k_action, mean.shape)
-        force, d_sample, d_log_prob, d_mean = disturbance_force(
+        force, d_sample, d_log_prob = disturbance_force(
             args, disturber_net, ts.disturber_params, privileged_n, ts.iteration, k_force)
 
         next_state, finished = batched_env.step(env_state, action, force, fresh)
@@ -435,7 +433,6 @@ def rollout(args, batched_env, networks, ts: TrainState):
             / max(args.max_force, 1e-9),
             disturber_sample=d_sample,
             disturber_log_prob=d_log_prob,
-            disturber_mean=d_mean,
         )
         episode_return = episode_return + finished.reward
         episode_length = episode_length + 1
@@ -744,7 +741,7 @@ class Logger:
     """One line to stdout every log_every iterations, every iteration to
     runs/{run_name}/metrics.jsonl, and to wandb with --track."""
 
-    def __init__(self, args: Args, run_dir: str, start_iteration: int):
+    def __init__(self, args: Args, run_dir: str):
         self.args = args
         self.file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
         self.wandb = None
@@ -754,8 +751,6 @@ class Logger:
             self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
                                     name=args.run_name, config=dataclasses.asdict(args),
                                     dir=run_dir, resume="allow")
-        self.start_time = time.time()
-        self.start_iteration = start_iteration
 
     def log(self, iteration: int, metrics: dict):
         record = {"iteration": iteration, **metrics}
@@ -783,14 +778,29 @@ def flatten_with_names(tree) -> dict:
             for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
-def save_checkpoint(path: str, ts: TrainState, args: Args):
-    """Everything needed to resume, as plain arrays in one .npz (no pickle); the run's
-    arguments as a JSON string. Written to a temporary file first, then renamed."""
-    arrays = flatten_with_names(jax.device_get(ts))
-    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
+def write_npz(path: str, arrays: dict):
+    """Plain arrays in one .npz (no pickle), written to a temporary file and then renamed, so
+    that a run killed while saving keeps its previous file."""
     tmp = path + ".tmp.npz"
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
+
+
+def read_npz(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise UserError(f"--resume: no checkpoint at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception:  # a truncated or foreign file
+        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+
+
+def save_checkpoint(path: str, ts: TrainState, args: Args):
+    """Everything needed to resume, with the run's arguments as a JSON string."""
+    arrays = flatten_with_names(jax.device_get(ts))
+    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
+    write_npz(path, arrays)
 
 
 def save_policy(path: str, ts: TrainState, args: Args, env: AliengoEnv):
@@ -808,20 +818,12 @@ def save_policy(path: str, ts: TrainState, args: Args, env: AliengoEnv):
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
     }
     arrays["__meta__"] = np.array(json.dumps(meta))
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    write_npz(path, arrays)
 
 
 def load_checkpoint(path: str, template: TrainState) -> TrainState:
     """Fill the template's leaves from a checkpoint, checking every name and shape."""
-    if not os.path.isfile(path):
-        raise UserError(f"--resume: no checkpoint at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            stored = {k: data[k] for k in data.files}
-    except Exception:  # a truncated or foreign file
-        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+    stored = read_npz(path)
     paths, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for key_path, leaf in paths:
@@ -834,14 +836,12 @@ def load_checkpoint(path: str, template: TrainState) -> TrainState:
 
 
 def read_checkpoint_args(path: str) -> Args:
-    if not os.path.isfile(path):
-        raise UserError(f"--resume: no checkpoint at {path}")
+    stored = read_npz(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            stored = json.loads(str(data["__args__"]))
-        stored["actor_hidden"] = tuple(stored["actor_hidden"])
-        stored["critic_hidden"] = tuple(stored["critic_hidden"])
-        return Args(**stored)
+        args = json.loads(str(stored["__args__"]))
+        args["actor_hidden"] = tuple(args["actor_hidden"])
+        args["critic_hidden"] = tuple(args["critic_hidden"])
+        return Args(**args)
     except Exception:
         raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
 
@@ -896,7 +896,7 @@ def main(args: Args) -> dict:
 
     previous_handlers = {sig: signal.signal(sig, request_stop)
                          for sig in (signal.SIGTERM, signal.SIGINT)}
-    logger = Logger(args, run_dir, int(ts.iteration))
+    logger = Logger(args, run_dir)
     print(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
           f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
     steps_per_iteration = args.num_envs * args.rollout_length
@@ -934,6 +934,11 @@ def main(args: Args) -> dict:
     else:
         print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
               f"policy {policy_path}", flush=True)
+    if metrics:
+        print(f"last iteration: task reward {metrics['task_reward']:.3f}, cost "
+              f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
+              f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}, fall fraction "
+              f"{metrics['fall_fraction']}", flush=True)
     return metrics
 
 

@@ -200,16 +200,18 @@ def test_ten_seconds_of_random_actions_and_100N_forces_stay_finite(randomised):
             state)
         finite = jnp.all(jnp.isfinite(state.obs["state"])) & jnp.all(
             jnp.isfinite(state.obs["privileged_state"])) & jnp.all(jnp.isfinite(state.reward))
-        return (reset_state, resets + done.sum()), (finite, jnp.max(jnp.abs(state.pipeline_state.qvel)))
+        return (reset_state, resets + done.sum()), (
+            finite, jnp.max(jnp.abs(state.pipeline_state.qvel)), jnp.min(state.info["cost"]))
 
     @jax.jit
     def rollout(rng):
         state = jax.vmap(env.reset)(jax.random.split(rng, batch))
-        (state, resets), (finite, max_qvel) = jax.lax.scan(
+        (state, resets), (finite, max_qvel, min_cost) = jax.lax.scan(
             body, (state, jnp.int32(0)), jax.random.split(rng, steps))
-        return finite, max_qvel, resets
+        return finite, max_qvel, resets, min_cost
 
-    finite, max_qvel, resets = rollout(jax.random.PRNGKey(0))
+    finite, max_qvel, resets, min_cost = rollout(jax.random.PRNGKey(0))
     assert bool(jnp.all(finite))
+    assert float(jnp.min(min_cost)) >= 0.0  # the cost is never negative
     assert float(jnp.max(max_qvel)) < 1e3
     assert int(resets) > 0  # the random policy falls, and the reset path is exercised
