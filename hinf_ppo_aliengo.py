@@ -674,6 +674,7 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
         ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
         done, episode_return, episode_length, fell, task_reward, reward_terms = ended
         episodes = jnp.sum(done)
+
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
@@ -937,8 +938,7 @@ def main(args: Args) -> dict:
     if metrics:
         print(f"last iteration: task reward {metrics['task_reward']:.3f}, cost "
               f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
-              f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}, fall fraction "
-              f"{metrics['fall_fraction']}", flush=True)
+              f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}", flush=True)
     return metrics
 
 
