@@ -703,6 +703,18 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
     return jax.jit(train_step, donate_argnums=0)
 
 
+def make_training(args: Args):
+    """The env, its batched wrapper, the four networks and the two optimisers of a run."""
+    env = AliengoEnv(AliengoConfig(terrain=args.terrain, max_force=args.max_force,
+                                   episode_length_s=args.episode_length_s))
+    batched_env = BatchedEnv(env, args.num_envs)
+    networks = make_networks(args, env)
+    optimiser = make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)
+    disturber_optimiser = make_optimiser(args.max_grad_norm)(
+        learning_rate=args.disturber_learning_rate)
+    return env, batched_env, networks, optimiser, disturber_optimiser
+
+
 def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser) -> TrainState:
     actor, critic, cost_critic, disturber_net = networks
     sizes = batched_env.env.observation_size
@@ -872,13 +884,7 @@ def main(args: Args) -> dict:
     with open(os.path.join(run_dir, "args.json"), "w") as f:
         json.dump(dataclasses.asdict(args), f, indent=2)
 
-    env = AliengoEnv(AliengoConfig(terrain=args.terrain, max_force=args.max_force,
-                                   episode_length_s=args.episode_length_s))
-    batched_env = BatchedEnv(env, args.num_envs)
-    networks = make_networks(args, env)
-    optimiser = make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)
-    disturber_optimiser = make_optimiser(args.max_grad_norm)(
-        learning_rate=args.disturber_learning_rate)
+    env, batched_env, networks, optimiser, disturber_optimiser = make_training(args)
     ts = init_train_state(args, batched_env, networks, optimiser, disturber_optimiser)
     if args.resume:
         ts = load_checkpoint(args.resume, ts)
@@ -888,6 +894,10 @@ def main(args: Args) -> dict:
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
     policy_path = os.path.join(run_dir, "policy.npz")
     stop = {"signal": None}
+
+    def save(ts):
+        save_checkpoint(checkpoint_path, ts, args)
+        save_policy(policy_path, ts, args, env)
 
     def request_stop(signum, _frame):
         # finish the running iteration, then save; a second Ctrl-C aborts at once
@@ -902,7 +912,7 @@ def main(args: Args) -> dict:
           f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
     steps_per_iteration = args.num_envs * args.rollout_length
     metrics = {}
-    first_iteration = True
+    start_iteration = int(ts.iteration)
     try:
         while int(ts.iteration) < args.iterations and stop["signal"] is None:
             started = time.time()
@@ -916,20 +926,17 @@ def main(args: Args) -> dict:
             elapsed = time.time() - started
             metrics.update(env_steps=iteration * steps_per_iteration,
                            steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
-            if first_iteration:
+            if iteration == start_iteration + 1:
                 print(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
-                first_iteration = False
             logger.log(iteration, metrics)
             if iteration % args.save_every == 0 or iteration == args.iterations:
-                save_checkpoint(checkpoint_path, ts, args)
-                save_policy(policy_path, ts, args, env)
+                save(ts)
     finally:
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
         logger.close()
     if stop["signal"] is not None:
-        save_checkpoint(checkpoint_path, ts, args)
-        save_policy(policy_path, ts, args, env)
+        save(ts)
         print(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
               f"checkpoint saved to {checkpoint_path}", flush=True)
     else:

@@ -19,7 +19,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 
 import hinf_ppo_aliengo as hp  # noqa: E402
-from envs import AliengoConfig, AliengoEnv  # noqa: E402
 
 VARIANTS = {  # name -> Args overrides
     "ours": {"disturber": "learned", "hinf_loss": True},
@@ -30,12 +29,7 @@ VARIANTS = {  # name -> Args overrides
 def measure(num_envs: int, variant: str, rollout_length: int, repeats: int) -> dict:
     args = hp.validate(hp.Args(num_envs=num_envs, rollout_length=rollout_length,
                                run_name="benchmark", **VARIANTS[variant]))
-    env = AliengoEnv(AliengoConfig())
-    batched_env = hp.BatchedEnv(env, num_envs)
-    networks = hp.make_networks(args, env)
-    optimiser = hp.make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)
-    disturber_optimiser = hp.make_optimiser(args.max_grad_norm)(
-        learning_rate=args.disturber_learning_rate)
+    _, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
     ts = hp.init_train_state(args, batched_env, networks, optimiser, disturber_optimiser)
     train_step = hp.make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
     t0 = time.perf_counter()
