@@ -9,7 +9,8 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
 
+from envs.a1_biped import A1BipedConfig, A1BipedEnv  # noqa: E402
 from envs.aliengo import AliengoConfig, AliengoEnv  # noqa: E402
 from envs.randomisation import RandomisationConfig  # noqa: E402
 
-__all__ = ["AliengoConfig", "AliengoEnv", "RandomisationConfig"]
+__all__ = ["A1BipedConfig", "A1BipedEnv", "AliengoConfig", "AliengoEnv", "RandomisationConfig"]

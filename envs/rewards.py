@@ -72,3 +72,37 @@ def orientation(projected_gravity_xy: jnp.ndarray):
 def base_height(height: jnp.ndarray, target: float):
     """(h - h_target)^2, h measured from the ground under the base."""
     return jnp.square(height - target)
+
+
+# ---------------------------------------------------------------- Table 1 (A1 biped) terms
+
+
+def joint_vel(joint_vel_: jnp.ndarray):
+    """||qdot||^2."""
+    return jnp.sum(jnp.square(joint_vel_), axis=-1)
+
+
+def orientation_alignment(v_f: jnp.ndarray, v_star: jnp.ndarray):
+    """r_ori = (0.5 cos_sim(v_f, v*) + 0.5)^2, in [0, 1]; 1 when the body x-axis v_f points
+    along v*. The paper's literal form is (0.5 cos(v_f . v*) + 0.5)^2, which peaks when v_f is
+    perpendicular to v*; its text says cosine similarity (shared/notes/paper-clarifications.md)."""
+    cos_sim = jnp.sum(v_f * v_star, axis=-1) / (
+        jnp.linalg.norm(v_f, axis=-1) * jnp.linalg.norm(v_star, axis=-1) + 1e-9)
+    return jnp.square(0.5 * cos_sim + 0.5)
+
+
+def root_height(height: jnp.ndarray, cap: float):
+    """min(h, cap). The paper's literal min(e^h, 0.55) is 0.55 for every h > -0.6 m, a constant
+    (shared/notes/paper-clarifications.md)."""
+    return jnp.minimum(height, cap)
+
+
+def contact_fraction(contacts: jnp.ndarray):
+    """sum_{j in set} j^contact / |set|: the collision and extra collision terms; contacts is
+    (..., |set|) of 0/1."""
+    return jnp.mean(contacts, axis=-1)
+
+
+def no_contact(contacts: jnp.ndarray):
+    """1[sum_f f^contact == 0]: the front feet contact term, 1 when none of these touches."""
+    return (jnp.sum(contacts, axis=-1) == 0).astype(jnp.float32)

@@ -1,0 +1,638 @@
+"""Unitree A1 walking on its hind legs in MJX: the paper's biped task (Section 5.4, Table 1).
+
+The robot starts each episode on four legs and has to learn to stand up on its hind legs (trunk
+pitched nose-up so that its x-axis points along v* = (0.2, 0, 1) / norm), then track a small
+velocity command there, while an external force pushes its trunk. Same structure and interface
+as `envs/aliengo.py`, so one training script pattern serves both robots.
+
+Brax `Env` interface: `reset(rng) -> State`, `step(state, action) -> State`, both jittable and
+vmappable. Construction takes one `A1BipedConfig`; every bad value is reported there, naming
+the field.
+
+What a step does (50 Hz policy, 4 physics substeps of 5 ms):
+  1. q_target = q_default + action_scale * action; for the first `delay_substeps` substeps of
+     the step the previous target is still in force (randomised system delay).
+  2. Each substep: tau = motor_strength * (Kp (q_target - q) - Kd qdot), clipped to the motor
+     limits, with `info["disturbance"]` (N, world frame, norm clipped to max_force, 50 N by
+     default) applied at the trunk's centre of mass.
+  3. Ground contacts of the trunk, thighs, calves and feet, read geometrically from their
+     primitive shapes against the floor height (no solver cost).
+  4. Rewards (Table 1), cost C = R_task_max - R_task, the stand-up / fall bookkeeping,
+     termination, command resampling, observations.
+
+`state.info` keys other code relies on (those of the Aliengo env, plus two flags):
+  disturbance (3,)   the external force for the coming step, N, world frame (envs/disturbance.py)
+  command (3,)       vx, vy (m/s, heading frame), yaw rate (rad/s, about world z)
+  task_reward        sum of the starred (task) terms with their scales, before dt scaling
+  R_task_max         the upper bound of task_reward (1.5)
+  cost               R_task_max - task_reward, in [0, R_task_max]
+  truncation         1.0 when the episode ended by time-out (bootstrap from the last state)
+  fell               1.0 on the step a fall happens (see `A1BipedEnv._falls`); with the default
+                     terminate_on_fall it also ends the episode
+  stood_up           1.0 while the robot is up on its hind legs, from the first step it got
+                     there until a fall
+  down               1.0 after a fall until the robot stands up again (so that, with
+                     terminate_on_fall=False, each fall is counted once)
+`state.metrics` holds every reward term's contribution (scale * dt * raw term) by name; the
+reward is their sum, clipped at zero with `only_positive_rewards` (the default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from envs import disturbance, randomisation, rewards, terrain
+from envs.aliengo import BOX_CORNER_SIGNS, quat_to_rot, yaw_quat
+
+ASSETS = os.path.join(os.path.dirname(__file__), "assets")
+SCENE_XML = os.path.join(ASSETS, "scene_a1.xml")
+
+TERRAIN_NAMES = ("flat",)
+LEGS = ("FR", "FL", "RR", "RL")
+FRONT_LEGS = ("FR", "FL")
+JOINT_NAMES = tuple(f"{leg}_{part}_joint" for leg in LEGS for part in ("hip", "thigh", "calf"))
+# Nominal four-legged pose (rad), per leg hip, thigh, calf: legged_gym's A1 (shared/robots/a1.md).
+# Zero action holds it: the trunk settles at 0.27 m (measured, MJX, nominal gains).
+DEFAULT_JOINT_POS = np.array([0.0, 0.8, -1.5] * 2 + [0.0, 1.0, -1.5] * 2, np.float32)
+# rad/s, from shared/robots/a1.md (the model file holds ranges and torque limits).
+JOINT_VEL_LIMITS = np.full(12, 21.0, np.float32)
+
+# PD gains: Table 3's nominal, which are A1 gains (shared/notes/paper-clarifications.md);
+# Table 3's x[0.8, 1.2] multipliers apply to them.
+KP_NOMINAL = 20.0
+KD_NOMINAL = 0.5
+
+# The ideal orientation of the body x-axis when standing on the hind legs (Appendix C).
+V_STAR = np.array([0.2, 0.0, 1.0], np.float32) / np.linalg.norm([0.2, 0.0, 1.0])
+ROOT_HEIGHT_CAP = 0.55  # m, Table 1's root height term saturates here
+
+# Table 1, paper names in the comments. Starred terms (R_task) and auxiliary ones; scale
+# before dt. Only the two tracking terms are starred; Section 4.2 says the task terms also keep
+# orientation and base height, and orientation does enter R_task through the r_ori factor, but
+# root height is not starred, so it stays auxiliary here.
+TASK_REWARD_SCALES = {
+    "tracking_lin_vel": 1.0,  # linear velocity tracking*, exp(-||v_xy - v_cmd||^2 / sigma) r_ori
+    "tracking_ang_vel": 0.5,  # angular velocity tracking*, exp(-(w_z - w_cmd)^2 / sigma) r_ori
+}
+AUX_REWARD_SCALES = {
+    "joint_vel": -2e-4,  # joint velocities, ||qdot||^2
+    "joint_acc": -2.5e-7,  # joint accelerations, ||qddot||^2
+    "action_rate": -0.01,  # action rate, ||a_t - a_{t-1}||^2 (the table's a_{t+1} - a_t)
+    "joint_pos_limits": -10.0,  # joint position limits, 1[q not in (q_min, q_max)]
+    "joint_vel_limits": -10.0,  # joint velocity limits
+    "torque_limits": -10.0,  # torque limits
+    "collision": -1.0,  # collision, sum_{j in P} j^contact / |P|
+    "extra_collision": -1.0,  # extra collision, sum_{j in E_p} j^contact / |E_p|
+    # front feet contact, 1[sum_{f in FL, FR} f^contact == 0] with scale +1.0: despite the
+    # name, a reward of 1 for having neither front foot on the ground.
+    "front_feet_contact": 1.0,
+    "orientation": 1.0,  # orientation r_ori = (0.5 cos_sim(v_f, v*) + 0.5)^2
+    "root_height": 1.0,  # root height, min(h, 0.55)
+}
+REWARD_SCALES = {**TASK_REWARD_SCALES, **AUX_REWARD_SCALES}
+# Each tracking term is at most 1 (r_ori <= 1), so R_task <= 1.0 + 0.5 (cost is computed before
+# dt scaling, as for the Aliengo; see README "Units of C and ||d||").
+R_TASK_MAX = float(sum(TASK_REWARD_SCALES.values()))
+
+# The penalised link sets of Table 1 ("P: the joints whose collisions with the ground are
+# penalised; E_p: those with stronger penalisation"; the paper names neither, this is the
+# reading): P = the trunk and every thigh and calf, i.e. all links but the feet; E_p = the
+# front thighs and calves, which must stay off the ground once the robot stands (a front-leg
+# contact after standing up is a fall). E_p is inside P, so front-leg contacts count twice.
+P_LINKS = ("trunk",) + tuple(f"{leg}_{part}" for part in ("thigh", "calf") for leg in LEGS)
+E_P_LINKS = tuple(f"{leg}_{part}" for part in ("thigh", "calf") for leg in FRONT_LEGS)
+
+# Observation scales (legged_gym's) and per-term uniform noise amplitudes, as for the Aliengo.
+OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "joint_pos": 1.0, "joint_vel": 0.05}
+COMMAND_SCALE = np.array([2.0, 2.0, 0.25], np.float32)
+NOISE = {"ang_vel": 0.2, "gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
+FORCE_OBS_SCALE = 0.02  # 50 N (the biped's training maximum) -> 1.0 in the privileged obs
+
+PROPRIO_SIZE = 3 + 3 + 3 + 12 + 12 + 12  # command, ang vel, gravity, q - q0, qdot, last action
+# The privileged (critic and disturber) observation, in order: (name, size). The Aliengo's
+# flat-ground parts, plus the stood-up flag, which the fall termination depends on.
+PRIVILEGED_LAYOUT = (
+    ("proprio", PROPRIO_SIZE),  # the actor's current frame, without noise
+    ("lin_vel", 3),  # heading frame (the tracked one), x OBS_SCALES["lin_vel"]
+    ("disturbance", 3),  # the force applied during the last step, N x FORCE_OBS_SCALE, world
+    ("physics", 5),  # friction, restitution, Kp factor, Kd factor, delay / max delay
+    ("motor_strength", 12),  # factor - 1
+    ("base_height", 1),  # m above the ground under the base
+    ("foot_contacts", 4),  # 1.0 where a foot touches the ground (FR, FL, RR, RL)
+    ("stood_up", 1),  # info["stood_up"] after this step
+)
+
+
+def privileged_slice(name: str) -> slice:
+    """Where a part of PRIVILEGED_LAYOUT sits in obs["privileged_state"]."""
+    start = 0
+    for part, size in PRIVILEGED_LAYOUT:
+        if part == name:
+            return slice(start, start + size)
+        start += size
+    raise KeyError(name)
+
+
+@dataclasses.dataclass(frozen=True)
+class A1BipedConfig:
+    """Everything that changes what the env simulates. Validated on construction."""
+
+    # The biped task is trained and evaluated on flat ground (Section 5.4); the only floor here.
+    terrain: str = "flat"
+    # Command ranges (min, max), sampled uniformly per episode and every command_resample_s.
+    # The paper gives no ranges for the biped task; these are small ones of our choosing, for
+    # walking slowly on the hind legs.
+    lin_vel_x: tuple[float, float] = (-0.3, 0.3)  # m/s, heading frame
+    lin_vel_y: tuple[float, float] = (-0.2, 0.2)  # m/s, heading frame
+    ang_vel_yaw: tuple[float, float] = (-0.5, 0.5)  # rad/s, about the world vertical
+    # (vx, vy, yaw rate) held for the whole episode instead of sampling (evaluation).
+    fixed_command: Optional[tuple[float, float, float]] = None
+    command_resample_s: float = 10.0
+    episode_length_s: float = 20.0
+    randomise: bool = True
+    randomisation: randomisation.RandomisationConfig = randomisation.RandomisationConfig()
+    # N, the norm of info["disturbance"] is clipped to this. The paper's biped disturbers
+    # sample in [0, 50] N (Section 5.4); its evaluation pushes of 100-150 N need a larger value.
+    max_force: float = 50.0
+    obs_noise: float = 1.0  # multiplies the per-term noise amplitudes; 0 turns noise off
+    history_length: int = 6  # proprioceptive frames stacked in the actor observation
+    # Clip each step's total reward at zero (legged_gym's only_positive_rewards), as for the
+    # Aliengo, so that a fall is never a way out of penalties.
+    only_positive_rewards: bool = True
+    # legged_gym's A1 uses 0.25; standing up takes the rear thighs about 0.9 rad from the
+    # nominal pose, 3.5 units of action at 0.25, so this task uses the Aliengo env's 0.5.
+    action_scale: float = 0.5
+    action_clip: float = 10.0  # actions are clipped to [-action_clip, action_clip]
+    kp: float = KP_NOMINAL
+    kd: float = KD_NOMINAL
+    # The joint position limit term counts a joint outside this fraction of its range, centred
+    # (legged_gym's soft_dof_pos_limit), as for the Aliengo.
+    joint_pos_soft_limit: float = 0.9
+    # Standing up: the robot counts as up on its hind legs (info["stood_up"]) when both front
+    # feet are off the ground, the base is higher than stand_height above the ground (on four
+    # legs it stands at 0.27 m; on its hind legs about 0.55 m) and the cosine between the body
+    # x-axis and v* exceeds stand_min_cos (0.8: about 37 degrees).
+    stand_height: float = 0.4  # m
+    stand_min_cos: float = 0.8
+    # Falls (see A1BipedEnv._falls): always the trunk touching the ground or the base below
+    # min_base_height; once stood up, also a front leg (thigh, calf or foot) touching the ground
+    # or the base below min_standing_height.
+    min_base_height: float = 0.12  # m
+    min_standing_height: float = 0.3  # m
+    # True for training (a fall ends the episode); False for evaluation, which counts the
+    # falls (info["fell"]) of a 20 s episode.
+    terminate_on_fall: bool = True
+    sim_dt: float = 0.005  # s
+    decimation: int = 4  # physics substeps per control step
+
+    def __post_init__(self):
+        if self.terrain not in TERRAIN_NAMES:
+            raise ValueError(
+                f"terrain: unknown terrain {self.terrain!r}; choose one of {TERRAIN_NAMES}")
+        for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: command range min {lo} > max {hi}")
+        if self.fixed_command is not None and len(self.fixed_command) != 3:
+            raise ValueError(f"fixed_command: needs (vx, vy, yaw_rate), got {self.fixed_command}")
+        if self.max_force < 0:
+            raise ValueError(f"max_force: must be >= 0 N, got {self.max_force}")
+        positive = ("command_resample_s", "episode_length_s", "action_scale", "action_clip",
+                    "kp", "sim_dt", "joint_pos_soft_limit", "stand_height")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("obs_noise", "kd", "min_base_height", "min_standing_height"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if not -1.0 <= self.stand_min_cos < 1.0:
+            raise ValueError(f"stand_min_cos: must be in [-1, 1), got {self.stand_min_cos}")
+        if self.min_standing_height >= self.stand_height:
+            raise ValueError(
+                f"min_standing_height: {self.min_standing_height} m must be below stand_height "
+                f"{self.stand_height} m, or standing up would itself be a fall")
+        if self.history_length < 1:
+            raise ValueError(f"history_length: must be >= 1, got {self.history_length}")
+        if self.decimation < 1:
+            raise ValueError(f"decimation: must be >= 1, got {self.decimation}")
+
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        return self.sim_dt * self.decimation
+
+
+def load_model(config: A1BipedConfig, heightfield: terrain.HeightField) -> mujoco.MjModel:
+    """The scene with the floor's hfield sized and filled from `heightfield`, as the Aliengo's.
+    MuJoCo rescales hfield data to [0, 1]; a flat floor is all zeros, so that changes nothing."""
+    assert np.ptp(heightfield.heights) == 0, "only flat floors: data would be rescaled"
+    spec = mujoco.MjSpec.from_file(SCENE_XML)
+    hfield = spec.hfields[0]
+    hfield.nrow, hfield.ncol = heightfield.nrow, heightfield.ncol
+    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, 1.0, heightfield.base_depth]
+    hfield.userdata = heightfield.heights.astype(np.float32).ravel().tolist()
+    spec.option.timestep = config.sim_dt
+    return spec.compile()
+
+
+def heading_yaw(rot: jnp.ndarray) -> jnp.ndarray:
+    """Which way the robot faces (rad about world z), for any pitch between level and upright.
+
+    On four legs that is the body x-axis; on the hind legs the x-axis points almost straight up
+    and the belly (-z) faces forward. The horizontal part of (x - z) is forward in both, and
+    for every nose-up pitch in between (cos p + sin |p| >= 1), so it never degenerates here.
+    """
+    forward = rot[:, 0] - rot[:, 2]
+    return jnp.arctan2(forward[1], forward[0])
+
+
+class A1BipedEnv(Env):
+    """See the module docstring. `env.dt` is the control period (0.02 s)."""
+
+    def __init__(self, config: A1BipedConfig = A1BipedConfig()):
+        self.config = config
+        self.heightfield = terrain.flat_heightfield()
+        self.mj_model = load_model(config, self.heightfield)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+
+        def body(name):
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+        def geom(name):
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+        self.trunk_body_id = body("trunk")
+        self.floor_geom_id = geom("floor")
+        self.foot_geom_ids = np.array([geom(f"{leg}_foot") for leg in LEGS])
+        self.foot_radius = float(m.geom_size[self.foot_geom_ids[0], 0])
+        self.front_foot_index = np.array([LEGS.index(leg) for leg in FRONT_LEGS])
+        # Links checked against the ground geometrically: the trunk box and the thigh and
+        # calf capsules, in the order of P_LINKS.
+        self.trunk_geom_id = geom("trunk")
+        self.trunk_half_size = jnp.asarray(m.geom_size[self.trunk_geom_id], jnp.float32)
+        self.capsule_geom_ids = np.array([geom(name) for name in P_LINKS[1:]])
+        self.capsule_sizes = jnp.asarray(m.geom_size[self.capsule_geom_ids, :2], jnp.float32)
+        self.extra_index = np.array([P_LINKS.index(name) for name in E_P_LINKS])
+
+        joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+        self.qpos_index = np.array([m.jnt_qposadr[j] for j in joint_ids])
+        self.qvel_index = np.array([m.jnt_dofadr[j] for j in joint_ids])
+        assert list(self.qpos_index) == list(range(7, 19)), "joints must follow the free joint"
+        self.joint_range = np.array([m.jnt_range[j] for j in joint_ids], np.float32)  # (12, 2)
+        self.torque_limits = np.array(m.actuator_ctrlrange[:, 1], np.float32)  # (12,)
+        self.default_joint_pos = jnp.asarray(DEFAULT_JOINT_POS)
+
+        middle = self.joint_range.mean(axis=1)
+        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.joint_pos_soft_limit
+        self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
+
+        self.heights = jnp.asarray(self.heightfield.heights)
+        self.episode_steps = int(round(config.episode_length_s / config.dt))
+        self.command_resample_steps = int(round(config.command_resample_s / config.dt))
+        self.R_task_max = R_TASK_MAX
+        self._data_template = mjx.put_data(m, mujoco.MjData(m))
+        self._noise_scales = self._make_noise_scales()
+
+    # ----------------------------------------------------------------- Brax Env properties
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    @property
+    def action_size(self) -> int:
+        return 12
+
+    @property
+    def observation_size(self) -> dict:
+        return {
+            "state": (self.config.history_length * PROPRIO_SIZE,),
+            "privileged_state": (sum(size for _, size in PRIVILEGED_LAYOUT),),
+        }
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    # ----------------------------------------------------------------- helpers
+    def ground_height(self, xy: jnp.ndarray) -> jnp.ndarray:
+        hf = self.heightfield
+        return terrain.ground_height(self.heights, hf.half_size_x, hf.half_size_y, xy)
+
+    def _make_noise_scales(self) -> jnp.ndarray:
+        """Uniform noise amplitude for each entry of the proprioceptive frame."""
+        return jnp.concatenate([
+            jnp.zeros(3),  # commands
+            jnp.full(3, NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
+            jnp.full(3, NOISE["gravity"]),
+            jnp.full(12, NOISE["joint_pos"] * OBS_SCALES["joint_pos"]),
+            jnp.full(12, NOISE["joint_vel"] * OBS_SCALES["joint_vel"]),
+            jnp.zeros(12),  # last action
+        ]) * self.config.obs_noise
+
+    def _sample_command(self, rng: jax.Array) -> jnp.ndarray:
+        c = self.config
+        if c.fixed_command is not None:
+            return jnp.asarray(c.fixed_command, jnp.float32)
+        lo = jnp.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
+        hi = jnp.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
+        return jax.random.uniform(rng, (3,), jnp.float32, lo, hi)
+
+    def _kinematics(self, data) -> dict:
+        """Quantities every reward, observation and termination reads.
+
+        The velocity command is tracked in the heading frame (world velocity rotated by the
+        robot's heading, `heading_yaw`) and the yaw rate about the world vertical: in the body
+        frame of a robot standing on its hind legs, x points up and z backwards, so the body
+        frame's v_xy and w_z, which the Aliengo tracks, would be the wrong quantities.
+        """
+        rot = quat_to_rot(data.qpos[3:7])  # body -> world
+        base_pos = data.qpos[:3]
+        yaw = heading_yaw(rot)
+        cos_yaw, sin_yaw = jnp.cos(yaw), jnp.sin(yaw)
+        v_world = data.qvel[:3]  # MJX qvel[:3] is world frame
+        ang_vel = data.qvel[3:6]  # body frame
+        return {
+            "rot": rot,
+            "lin_vel": jnp.array([  # heading frame
+                cos_yaw * v_world[0] + sin_yaw * v_world[1],
+                -sin_yaw * v_world[0] + cos_yaw * v_world[1],
+                v_world[2],
+            ]),
+            "yaw_rate": (rot @ ang_vel)[2],  # rad/s about world z
+            "ang_vel": ang_vel,
+            "gravity": rot.T @ jnp.array([0.0, 0.0, -1.0]),
+            "v_f": rot[:, 0],  # the body x-axis in the world frame
+            "height": base_pos[2] - self.ground_height(base_pos[:2]),
+            "q": data.qpos[7:],
+            "qd": data.qvel[6:],
+        }
+
+    def _foot_contacts(self, data) -> jnp.ndarray:
+        """(4,) 1.0 where a foot touches the ground (within 1 cm), read geometrically."""
+        foot_pos = data.geom_xpos[self.foot_geom_ids]  # (4, 3)
+        clearance = foot_pos[:, 2] - self.ground_height(foot_pos[:, :2]) - self.foot_radius
+        return (clearance < 0.01).astype(jnp.float32)
+
+    def _link_contacts(self, data) -> jnp.ndarray:
+        """(len(P_LINKS),) 1.0 where a link of P_LINKS is at or below the ground: the trunk box
+        by its 8 corners, each capsule by its two end spheres (on flat ground a capsule's
+        lowest point is an end's). Geometric, so it costs nothing in the solver."""
+        pos = data.geom_xpos[self.trunk_geom_id]  # (3,)
+        mat = data.geom_xmat[self.trunk_geom_id]  # (3, 3)
+        corners = pos + (BOX_CORNER_SIGNS * self.trunk_half_size) @ mat.T  # (8, 3)
+        trunk = jnp.any(corners[:, 2] <= self.ground_height(corners[:, :2]))
+
+        centre = data.geom_xpos[self.capsule_geom_ids]  # (8, 3)
+        axis = data.geom_xmat[self.capsule_geom_ids][:, :, 2]  # (8, 3), capsule's local z
+        radius, half_length = self.capsule_sizes[:, 0], self.capsule_sizes[:, 1]  # (8,)
+        ends = centre[:, None, :] + jnp.array([-1.0, 1.0])[None, :, None] * (
+            half_length[:, None, None] * axis[:, None, :])  # (8, 2, 3)
+        below = ends[..., 2] - radius[:, None] <= self.ground_height(ends[..., :2])  # (8, 2)
+        return jnp.concatenate([trunk[None], jnp.any(below, axis=1)]).astype(jnp.float32)
+
+    def _cos_to_v_star(self, v_f: jnp.ndarray) -> jnp.ndarray:
+        return jnp.dot(v_f, V_STAR) / (jnp.linalg.norm(v_f) + 1e-9)
+
+    def _is_standing(self, kin: dict, foot_contacts: jnp.ndarray) -> jnp.ndarray:
+        """Up on the hind legs: front feet in the air, base high, body x near v*."""
+        c = self.config
+        return (
+            (jnp.sum(foot_contacts[self.front_foot_index]) == 0)
+            & (kin["height"] > c.stand_height)
+            & (self._cos_to_v_star(kin["v_f"]) > c.stand_min_cos)
+        )
+
+    def _falls(self, kin, foot_contacts, link_contacts, stood_up, finite) -> jnp.ndarray:
+        """The evaluation's fall: at any time the trunk on the ground, the base below
+        min_base_height or the simulation blowing up; after the robot has stood up, also a
+        front leg (thigh, calf or foot) on the ground or the base below min_standing_height
+        (it came down off its hind legs)."""
+        c = self.config
+        trunk_contact = link_contacts[0] > 0
+        front_leg_contact = (jnp.sum(link_contacts[self.extra_index])
+                             + jnp.sum(foot_contacts[self.front_foot_index])) > 0
+        collapsed = trunk_contact | (kin["height"] < c.min_base_height) | ~finite
+        came_down = (stood_up > 0) & (front_leg_contact | (kin["height"] < c.min_standing_height))
+        return collapsed | came_down
+
+    def _proprio(self, kin: dict, command: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
+        """(PROPRIO_SIZE,) one noise-free frame of what the robot itself can measure."""
+        return jnp.concatenate([
+            command * COMMAND_SCALE,
+            kin["ang_vel"] * OBS_SCALES["ang_vel"],
+            kin["gravity"],
+            (kin["q"] - self.default_joint_pos) * OBS_SCALES["joint_pos"],
+            kin["qd"] * OBS_SCALES["joint_vel"],
+            last_action,
+        ])
+
+    def _privileged(self, proprio, kin, force, params, foot_contacts, stood_up) -> jnp.ndarray:
+        """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only
+        the simulator knows."""
+        max_delay = max(1, self.config.randomisation.delay_substeps[1])
+        parts = {
+            "proprio": proprio,
+            "lin_vel": kin["lin_vel"] * OBS_SCALES["lin_vel"],
+            "disturbance": force * FORCE_OBS_SCALE,
+            "physics": jnp.stack([params["friction"], params["restitution"], params["kp_factor"],
+                                  params["kd_factor"], params["delay_substeps"] / max_delay]),
+            "motor_strength": params["motor_strength"] - 1.0,
+            "base_height": kin["height"][None],
+            "foot_contacts": foot_contacts,
+            "stood_up": jnp.reshape(stood_up, (1,)),
+        }
+        return jnp.concatenate([parts[name] for name, _ in PRIVILEGED_LAYOUT])
+
+    def _observe(self, kin, command, last_action, force, params, foot_contacts, stood_up,
+                 history, rng):
+        """Returns (obs dict, new history). The history holds noisy frames, newest last."""
+        proprio = self._proprio(kin, command, last_action)
+        noise = jax.random.uniform(rng, proprio.shape, minval=-1.0, maxval=1.0)
+        noisy = proprio + noise * self._noise_scales
+        history = jnp.concatenate([history[1:], noisy[None]], axis=0)
+        obs = {
+            "state": history.reshape(-1),
+            "privileged_state": self._privileged(
+                proprio, kin, force, params, foot_contacts, stood_up),
+        }
+        return obs, history
+
+    # ----------------------------------------------------------------- reset / step
+    def reset(self, rng: jax.Array) -> State:
+        """On four legs in the (randomised) nominal pose, feet just above the ground: as in the
+        paper, the policy has to learn to stand up."""
+        c = self.config
+        k_params, k_joints, k_yaw, k_cmd, k_noise, rng = jax.random.split(rng, 6)
+        if c.randomise:
+            params = randomisation.sample_params(k_params, c.randomisation, 12)
+            joint_factor = jax.random.uniform(
+                k_joints, (12,), jnp.float32, *c.randomisation.initial_joint_factor)
+        else:
+            params = randomisation.nominal_params(12)
+            joint_factor = jnp.ones(12)
+        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
+        q0 = jnp.clip(self.default_joint_pos * joint_factor, lo, hi)
+        yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
+
+        # Place the base so that the lowest foot sits 5 mm above the ground under it.
+        model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
+        qpos = jnp.concatenate([jnp.zeros(3), yaw_quat(yaw), q0])
+        data = self._data_template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
+        data = mjx.kinematics(model, data)
+        foot_pos = data.geom_xpos[self.foot_geom_ids]
+        lift = jnp.max(self.ground_height(foot_pos[:, :2]) - foot_pos[:, 2]) + self.foot_radius
+        data = data.replace(qpos=qpos.at[2].set(lift + 0.005))
+        data = mjx.forward(model, data)
+
+        command = self._sample_command(k_cmd)
+        zeros12 = jnp.zeros(12)
+        force = jnp.zeros(3)
+        kin = self._kinematics(data)
+        foot_contacts = self._foot_contacts(data)
+        # Start the history with copies of the first frame, as if the robot had stood still.
+        first = self._proprio(kin, command, zeros12)
+        history = jnp.tile(first[None], (c.history_length, 1))
+        obs, history = self._observe(kin, command, zeros12, force, params, foot_contacts,
+                                     jnp.float32(0.0), history, k_noise)
+        info = {
+            "rng": rng,
+            "command": command,
+            "disturbance": force,
+            "randomisation": params,
+            "episode_step": jnp.int32(0),
+            "last_action": zeros12,
+            "last_last_action": zeros12,
+            "last_joint_vel": jnp.zeros(12),
+            "obs_history": history,
+            "task_reward": jnp.float32(0.0),
+            "R_task_max": jnp.float32(self.R_task_max),
+            "cost": jnp.float32(0.0),
+            "truncation": jnp.float32(0.0),
+            "fell": jnp.float32(0.0),
+            "stood_up": jnp.float32(0.0),
+            "down": jnp.float32(0.0),
+        }
+        metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
+        return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
+
+    def step(self, state: State, action: jnp.ndarray) -> State:
+        c = self.config
+        info = dict(state.info)
+        params = info["randomisation"]
+        rng, k_cmd, k_noise = jax.random.split(info["rng"], 3)
+        action = jnp.clip(action, -c.action_clip, c.action_clip)
+
+        # --- physics: PD control with delay, external force on the trunk
+        model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
+        force = disturbance.clip_force_norm(info["disturbance"], c.max_force)  # (3,) N, world
+        data = state.pipeline_state
+        data = data.replace(
+            xfrc_applied=disturbance.apply_body_force(data.xfrc_applied, self.trunk_body_id, force))
+        previous_target = self.default_joint_pos + c.action_scale * info["last_action"]
+        target = self.default_joint_pos + c.action_scale * action
+        kp = c.kp * params["kp_factor"]
+        kd = c.kd * params["kd_factor"]
+
+        def substep(data, k):
+            q_target = jnp.where(k < params["delay_substeps"], previous_target, target)
+            tau = kp * (q_target - data.qpos[7:]) - kd * data.qvel[6:]
+            tau = jnp.clip(params["motor_strength"] * tau, -self.torque_limits, self.torque_limits)
+            return mjx.step(model, data.replace(ctrl=tau)), tau
+
+        data, torques = jax.lax.scan(substep, data, jnp.arange(c.decimation))
+        torque = torques[-1]  # (12,) N m, the last substep's, as legged_gym's rewards use
+
+        # --- contacts, read geometrically
+        kin = self._kinematics(data)
+        foot_contacts = self._foot_contacts(data)  # (4,) FR, FL, RR, RL
+        link_contacts = self._link_contacts(data)  # (9,) P_LINKS
+
+        # --- rewards (Table 1)
+        joint_acc = (kin["qd"] - info["last_joint_vel"]) / c.dt
+        command = info["command"]
+        r_ori = rewards.orientation_alignment(kin["v_f"], V_STAR)
+        raw = {
+            # the tracking terms are gated by r_ori: stand first, then follow the command
+            "tracking_lin_vel": rewards.tracking_lin_vel(kin["lin_vel"][:2], command[:2]) * r_ori,
+            "tracking_ang_vel": rewards.tracking_ang_vel(kin["yaw_rate"], command[2]) * r_ori,
+            "joint_vel": rewards.joint_vel(kin["qd"]),
+            "joint_acc": rewards.joint_acc(joint_acc),
+            "action_rate": rewards.action_rate(action, info["last_action"]),
+            "joint_pos_limits": rewards.outside_limits(
+                kin["q"], self.soft_joint_pos_limits[:, 0], self.soft_joint_pos_limits[:, 1]),
+            "joint_vel_limits": rewards.outside_limits(
+                kin["qd"], -JOINT_VEL_LIMITS, JOINT_VEL_LIMITS),
+            "torque_limits": rewards.outside_limits(
+                torque, -self.torque_limits, self.torque_limits),
+            "collision": rewards.contact_fraction(link_contacts),
+            "extra_collision": rewards.contact_fraction(link_contacts[self.extra_index]),
+            "front_feet_contact": rewards.no_contact(foot_contacts[self.front_foot_index]),
+            "orientation": r_ori,
+            # the paper's literal min(e^h, 0.55) is constant; min(h, 0.55) (clarifications)
+            "root_height": rewards.root_height(kin["height"], ROOT_HEIGHT_CAP),
+        }
+        # legged_gym convention: each term is multiplied by its scale and by the control dt.
+        contributions = {name: REWARD_SCALES[name] * c.dt * raw[name] for name in raw}
+        reward = sum(contributions.values())
+        if c.only_positive_rewards:
+            reward = jnp.maximum(reward, 0.0)
+        task_reward = sum(TASK_REWARD_SCALES[name] * raw[name] for name in TASK_REWARD_SCALES)
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        task_reward = jnp.where(finite, task_reward, 0.0)
+        cost = jnp.maximum(self.R_task_max - task_reward, 0.0)
+
+        # --- standing up and falls. A fall counts once: `down` holds until the robot stands
+        # up again, which only matters when falls do not end the episode (evaluation).
+        standing = self._is_standing(kin, foot_contacts)
+        falling = self._falls(kin, foot_contacts, link_contacts, info["stood_up"], finite)
+        fell = falling & (info["down"] == 0)
+        stood_up = ((info["stood_up"] > 0) | standing) & ~falling
+        down = jnp.where(standing & ~falling, False, (info["down"] > 0) | falling)
+
+        episode_step = info["episode_step"] + 1
+        timeout = episode_step >= self.episode_steps
+        ended_by_fall = (fell & c.terminate_on_fall) | ~finite
+        done = ended_by_fall | timeout
+
+        # --- commands: resampled every command_resample_s
+        resample = (episode_step % self.command_resample_steps) == 0
+        command = jnp.where(resample, self._sample_command(k_cmd), command)
+
+        stood_up = stood_up.astype(jnp.float32)
+        obs, history = self._observe(kin, command, action, force, params, foot_contacts,
+                                     stood_up, info["obs_history"], k_noise)
+        obs = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), obs)
+        info.update(
+            rng=rng,
+            command=command,
+            disturbance=force,
+            episode_step=episode_step,
+            last_action=action,
+            last_last_action=info["last_action"],
+            last_joint_vel=kin["qd"],
+            obs_history=history,
+            task_reward=task_reward,
+            cost=cost,
+            truncation=(timeout & ~ended_by_fall).astype(jnp.float32),
+            fell=fell.astype(jnp.float32),
+            stood_up=stood_up,
+            down=down.astype(jnp.float32),
+        )
+        return state.replace(
+            pipeline_state=data,
+            obs=obs,
+            reward=jnp.where(finite, reward, 0.0),
+            done=done.astype(jnp.float32),
+            metrics=contributions,
+            info=info,
+        )
