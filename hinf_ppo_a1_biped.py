@@ -1,0 +1,998 @@
+"""H-infinity PPO for a Unitree A1 walking on its hind legs, with a learnable disturber.
+
+The paper's biped task (*Learning H-Infinity Locomotion Control*, Long et al., CoRL 2024,
+Section 5.4): the A1 starts on four legs on flat ground, learns to stand up on its hind legs and
+to track a small velocity command there (Table 1's rewards, `envs/a1_biped.py`), while a
+disturber network pushes its trunk with forces of 0 to 50 N. The method is that of Section 4 and
+Algorithm 1, as in `hinf_ppo_aliengo.py` (this file repeats it so that it reads on its own): the
+disturber maximises the cost it causes minus eta times its force; the actor maximises the PPO
+objective plus lambda times the H-infinity constraint term
+L_Hinf = E[eta ||d|| - C + V_cost(s) - V_cost(s')], and lambda follows dual gradient descent.
+
+    python hinf_ppo_a1_biped.py --eta 1.0                       # the paper's method ("ours")
+    python hinf_ppo_a1_biped.py --variant baseline              # uniform 0-50 N forces, no H-inf
+    python hinf_ppo_a1_biped.py --num-envs 64 --iterations 50   # a CPU-sized run
+
+The whole iteration (rollout, advantages, epochs x minibatches, dual and eta updates) is one
+jitted function; the Python loop only logs and checkpoints. README.md ("Training the A1 biped",
+and "Training" for the Aliengo) describes the outputs, the units of C and ||d||, and how the
+code maps to the paper's equations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+from typing import NamedTuple, Optional, Sequence
+
+# ---------------------------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------------------------
+
+# The paper's two biped training settings, as (disturber, hinf_loss). Section 5.4: "Identical to
+# the quadrupedal locomotion task, the baseline bipedal policy is trained with a normal random
+# disturber while our method is trained with the proposed adaptive disturber. Both disturbers
+# have the same sample space ranging from 0N to 50N." The biped comparison has only these two
+# (no ablations); the baseline is, as for the quadruped, without the H-infinity loss, and its
+# random forces are uniform in [0, max force] from the start (no curriculum is mentioned).
+# The quadruped's ablations can still be composed with --disturber and --hinf-loss.
+VARIANTS = {
+    "ours": ("learned", True),
+    "baseline": ("uniform", False),
+}
+DISTURBERS = ("learned", "curriculum", "uniform", "none")
+
+
+@dataclasses.dataclass
+class Args:
+    # --- experiment
+    exp_name: str = "hinf_ppo_a1_biped"
+    """name of this experiment (the first part of the run name)"""
+    seed: int = 1
+    """seed of the whole run: networks, environments, disturbances"""
+    run_name: Optional[str] = None
+    """folder under runs/ for logs and checkpoints; default {exp_name}__{variant}__{seed}__{time}"""
+    track: bool = False
+    """log to Weights & Biases (needs network and an API key)"""
+    wandb_project_name: str = "hinf-loco"
+    """the wandb project"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team or user)"""
+    log_every: int = 1
+    """print one progress line every this many iterations"""
+    save_every: int = 100
+    """write a checkpoint every this many iterations (and always at the end)"""
+    resume: Optional[str] = None
+    """path of a checkpoint (.npz) to continue from; its run's arguments are used"""
+
+    # --- environment (flat ground: the biped task has no terrains, Section 5.4)
+    num_envs: int = 4096
+    """parallel environments (the paper: 4096)"""
+    episode_length_s: float = 20.0
+    """episode time-out, s"""
+
+    # --- PPO (the lab's locomotion defaults)
+    rollout_length: int = 100
+    """control steps per environment per iteration (the paper: 100)"""
+    iterations: int = 10000
+    """training iterations, each a rollout plus an update (Section 5.4: "10000 epochs for the sake
+    of stronger demands of this task")"""
+    update_epochs: int = 5
+    """passes over each rollout"""
+    num_minibatches: int = 4
+    """minibatches per pass"""
+    learning_rate: float = 1e-3
+    """initial learning rate of the actor and both critics"""
+    desired_kl: float = 0.01
+    """adaptive learning rate: target KL per minibatch; 0 keeps the learning rate fixed"""
+    gamma: float = 0.99
+    """discount of the reward"""
+    gae_lambda: float = 0.95
+    """GAE lambda (for reward and cost alike)"""
+    clip_coef: float = 0.2
+    """PPO clip range, also used for the value, H-infinity and disturber surrogates"""
+    ent_coef: float = 0.01
+    """entropy bonus of the actor"""
+    vf_coef: float = 1.0
+    """weight of the value losses (V and V_cost)"""
+    max_grad_norm: float = 1.0
+    """global gradient-norm clip"""
+    init_action_std: float = 0.5
+    """initial standard deviation of the actor's Gaussian. Not rsl_rl's 1.0, as in
+    hinf_ppo_aliengo.py (there, at action scale 0.5 and Kp 40, it saturated a motor nearly every
+    step and the torque-limit term zeroed every clipped reward); the A1 env uses the same action
+    scale 0.5, with Kp 20"""
+    actor_hidden: tuple[int, ...] = (512, 256, 128)
+    """hidden layers of the actor (ELU)"""
+    critic_hidden: tuple[int, ...] = (512, 256, 128)
+    """hidden layers of V, V_cost and the disturber (ELU)"""
+
+    # --- disturber and H-infinity
+    variant: Optional[str] = None
+    """shortcut by the paper's names for the biped comparison (Section 5.4): ours (learned
+    disturber, H-infinity loss) | baseline ("a normal random disturber" with the same 0-50 N
+    sample space: uniform, no H-infinity loss); sets --disturber and --hinf-loss"""
+    disturber: str = "learned"
+    """learned | uniform (random direction, magnitude uniform in [0, max force]) | curriculum
+    (the same, its bound growing 0 -> max force over training) | none"""
+    hinf_loss: bool = True
+    """add lambda * L_Hinf to the actor objective and train V_cost"""
+    max_force: float = 50.0
+    """force bound, N (Section 5.4: 0 to 50 N for both biped disturbers): the learned disturber
+    is clipped to it, the uniform one samples up to it, the curriculum grows to it"""
+    eta: float = 1.0
+    """initial eta, cost per unit of ||d|| (||d|| = force / max force, C before dt scaling)"""
+    lambda_init: float = 1.0
+    """initial Lagrange multiplier lambda of the H-infinity constraint"""
+    alpha: float = 0.05
+    """step size of lambda's dual gradient descent"""
+    cost_gamma: float = 0.99
+    """discount of the cost (gamma_2 of the paper) for V_cost"""
+    disturber_learning_rate: float = 1e-3
+    """learning rate of the disturber"""
+    disturber_init_std: float = 0.2
+    """initial std of the disturber's Gaussian, in units of max force"""
+    disturber_ent_coef: float = 0.0
+    """entropy bonus of the disturber"""
+    eta_min_force_norm: float = 1e-3
+    """skip the eta update when the mean ||d|| of a rollout is below this (no disturbance)"""
+
+
+class UserError(Exception):
+    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+def validate(args: Args) -> Args:
+    """Resolve --variant and turn every bad combination into one readable error."""
+    if args.variant is not None:
+        if args.variant not in VARIANTS:
+            raise UserError(f"--variant: unknown variant {args.variant!r}; "
+                            f"choose one of {', '.join(VARIANTS)}")
+        args.disturber, args.hinf_loss = VARIANTS[args.variant]
+    if args.disturber not in DISTURBERS:
+        raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
+                        f"choose one of {', '.join(DISTURBERS)}")
+    if not args.eta > 0:
+        raise UserError(f"--eta: must be > 0, got {args.eta}")
+    if args.max_force < 0:
+        raise UserError(f"--max-force: must be >= 0 N, got {args.max_force}")
+    if args.disturber != "none" and args.max_force == 0:
+        raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; use --disturber none")
+    if args.lambda_init < 0 or args.alpha < 0:
+        raise UserError("--lambda-init and --alpha: must be >= 0")
+    for name in ("num_envs", "rollout_length", "iterations", "update_epochs", "num_minibatches",
+                 "log_every", "save_every"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if (args.num_envs * args.rollout_length) % args.num_minibatches:
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide the batch of "
+                        f"num_envs x rollout_length = {args.num_envs * args.rollout_length}")
+    if args.num_envs % args.num_minibatches:
+        raise UserError(f"--num-envs: {args.num_envs} is not divisible by --num-minibatches "
+                        f"{args.num_minibatches}")
+    for name in ("learning_rate", "disturber_learning_rate", "clip_coef", "init_action_std",
+                 "disturber_init_std", "episode_length_s"):
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
+    if args.run_name is None:
+        variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
+        args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
+    return args
+
+
+# Heavy imports after Args, so that `--help` and bad flags answer at once.
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from flax import linen as nn  # noqa: E402
+from flax import struct  # noqa: E402
+
+from envs import A1BipedConfig, A1BipedEnv, disturbance  # noqa: E402
+from envs.a1_biped import REWARD_SCALES  # noqa: E402
+
+# ---------------------------------------------------------------------------------------------
+# Environment wrapper: batching, auto-reset, the disturbance field
+# ---------------------------------------------------------------------------------------------
+
+
+def tree_where(mask, on_true, on_false):
+    """Per-environment select between two batched pytrees; mask (num_envs,)."""
+    def select(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+    return jax.tree.map(select, on_true, on_false)
+
+
+class BatchedEnv:
+    """num_envs copies of the env stepped together, each reset when its episode ends.
+
+    Resetting every environment at every step (and selecting) would cost about as much as
+    a physics step; instead a fresh reset state per environment is drawn once per rollout and
+    swapped in where an episode ends. An environment that ends two episodes within one
+    rollout (100 steps = 2 s) starts both from the same draw. (Flat ground only: no terrain
+    curriculum, unlike the Aliengo script.)
+    """
+
+    def __init__(self, env: A1BipedEnv, num_envs: int):
+        self.env = env
+        self.num_envs = num_envs
+
+    def reset(self, rng):
+        return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
+
+    def step(self, state, action, force, fresh):
+        """Returns (state to continue from, the finished step's state before any reset).
+
+        force: (num_envs, 3) N, world frame; the env clips its norm to its max_force.
+        """
+        state = state.replace(info={**state.info, "disturbance": force})
+        finished = jax.vmap(self.env.step)(state, action)
+        continuing = tree_where(finished.done > 0, fresh, finished)
+        return continuing, finished
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks: actor pi, critic V, cost critic V_cost, disturber d
+# ---------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.elu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian with a state-independent log std: the actor pi(a|s) and the
+    disturber d(s), which outputs a 3-D force in units of max force."""
+
+    hidden: Sequence[int]
+    size: int
+    init_std: float
+
+    @nn.compact
+    def __call__(self, obs):
+        mean = MLP(self.hidden, self.size, out_scale=0.01)(obs)
+        log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)),
+                             (self.size,))
+        return mean, log_std
+
+
+class ValueFunction(nn.Module):
+    """V(s) for the reward, or V_cost(s) for the cost C."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, 1)(obs)[..., 0]
+
+
+def gaussian_log_prob(x, mean, log_std):
+    return jnp.sum(-0.5 * jnp.square((x - mean) / jnp.exp(log_std)) - log_std
+                   - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
+
+
+def gaussian_kl(mean_old, log_std_old, mean, log_std):
+    """KL(old || new) of diagonal Gaussians, summed over dimensions."""
+    var_old, var = jnp.exp(2 * log_std_old), jnp.exp(2 * log_std)
+    return jnp.sum(log_std - log_std_old + (var_old + jnp.square(mean_old - mean)) / (2 * var)
+                   - 0.5, axis=-1)
+
+
+# Observation normalisation with running statistics (Chan et al.'s parallel update).
+@struct.dataclass
+class RunningStats:
+    mean: jnp.ndarray
+    var: jnp.ndarray
+    count: jnp.ndarray
+
+    @classmethod
+    def create(cls, size):
+        return cls(jnp.zeros(size), jnp.ones(size), jnp.float32(1e-4))
+
+    def update(self, x):
+        """x (..., size): merge a batch into the statistics."""
+        x = x.reshape(-1, x.shape[-1])
+        n = x.shape[0]
+        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + jnp.square(delta) * self.count * n / total
+        return RunningStats(mean, m2 / total, total)
+
+    def normalise(self, x):
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollout
+# ---------------------------------------------------------------------------------------------
+
+
+class Transition(NamedTuple):
+    """One control step of every environment, (num_envs, ...) each."""
+
+    obs: jnp.ndarray  # (N, 270) actor observation, raw
+    privileged_obs: jnp.ndarray  # (N, 74) critic / disturber observation, raw
+    action: jnp.ndarray  # (N, 12)
+    log_prob: jnp.ndarray  # (N,) log pi_old(a|s)
+    action_mean: jnp.ndarray  # (N, 12) pi_old's mean, for the KL
+    value: jnp.ndarray  # (N,) V_old(s_t)
+    cost_value: jnp.ndarray  # (N,) V_cost_old(s_t)
+    next_value: jnp.ndarray  # (N,) V_old(s_t+1); 0 after a fall, the final state's at time-out
+    next_cost_value: jnp.ndarray  # (N,) V_cost_old(s_t+1), likewise
+    reward: jnp.ndarray  # (N,) R_t (all Table 1 terms, dt-scaled)
+    cost: jnp.ndarray  # (N,) C_t = R_task_max - R_task_t (before dt scaling)
+    done: jnp.ndarray  # (N,) the episode ended at this step (fall or time-out)
+    force_norm: jnp.ndarray  # (N,) ||d_t|| = |force| / max_force, in [0, 1]
+    disturber_sample: jnp.ndarray  # (N, 3) the disturber's Gaussian sample (units of max force)
+    disturber_log_prob: jnp.ndarray  # (N,) log d_old(sample|s)
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {"actor", "critic", "cost_critic"}: one optimiser, adaptive learning rate
+    opt_state: optax.OptState
+    disturber_params: dict
+    disturber_opt_state: optax.OptState
+    obs_stats: RunningStats
+    privileged_stats: RunningStats
+    eta: jnp.ndarray  # H-infinity bound estimate, cost per unit ||d||
+    lam: jnp.ndarray  # lambda, the Lagrange multiplier of the H-infinity constraint
+    learning_rate: jnp.ndarray
+    env_state: object  # batched brax State
+    episode_return: jnp.ndarray  # (N,) running sums for logging
+    episode_length: jnp.ndarray  # (N,)
+    episode_stood_up: jnp.ndarray  # (N,) 1.0 once the episode's robot has stood up
+    iteration: jnp.ndarray
+    rng: jax.Array
+
+
+def make_networks(args: Args, env: A1BipedEnv):
+    actor = GaussianPolicy(args.actor_hidden, env.action_size, args.init_action_std)
+    critic = ValueFunction(args.critic_hidden)
+    cost_critic = ValueFunction(args.critic_hidden)
+    disturber_net = GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std)
+    return actor, critic, cost_critic, disturber_net
+
+
+def make_optimiser(max_grad_norm):
+    """Adam after a global-norm clip, with the learning rate as state (for the KL schedule)."""
+    def build(learning_rate):
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(learning_rate))
+    return optax.inject_hyperparams(build)
+
+
+def disturbance_force(args, disturber_net, disturber_params, privileged_n, iteration, rng):
+    """The force for the coming step, by disturber mode. Returns (force (N, 3) N, the
+    disturber's sample, its log prob); the last two are zeros unless the disturber is learned."""
+    num_envs = privileged_n.shape[0]
+    zeros3, zeros = jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
+    if args.disturber == "learned":
+        mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+        sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        log_prob = gaussian_log_prob(sample, mean, log_std)
+        force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
+        return force, sample, log_prob
+    if args.disturber == "curriculum":
+        # upper bound grows linearly from 0 to max_force over the run; direction uniform
+        bound = args.max_force * jnp.minimum(1.0, iteration / args.iterations)
+        return disturbance.uniform_force(rng, bound, (num_envs,)), zeros3, zeros
+    if args.disturber == "uniform":
+        return disturbance.uniform_force(rng, args.max_force, (num_envs,)), zeros3, zeros
+    return zeros3, zeros3, zeros
+
+
+def rollout(args, batched_env, networks, ts: TrainState):
+    """Runs pi_old (and d_old) for rollout_length steps. Returns (new ts, transitions (T, N),
+    finished-episode statistics)."""
+    actor, critic, cost_critic, disturber_net = networks
+    rng, reset_rng = jax.random.split(ts.rng)
+    fresh = batched_env.reset(reset_rng)  # swapped in where an episode ends (see BatchedEnv)
+
+    def step(carry, _):
+        env_state, episode_return, episode_length, episode_stood_up, rng = carry
+        rng, k_action, k_force = jax.random.split(rng, 3)
+        obs_n = ts.obs_stats.normalise(env_state.obs["state"])
+        privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
+        mean, log_std = actor.apply(ts.params["actor"], obs_n)
+        action = mean + jnp.exp(log_std) * jax.random.normal(k_action, mean.shape)
+        force, d_sample, d_log_prob = disturbance_force(
+            args, disturber_net, ts.disturber_params, privileged_n, ts.iteration, k_force)
+
+        next_state, finished = batched_env.step(env_state, action, force, fresh)
+
+        # Values of s_t and s_t+1 (the finished step's own state, before any reset).
+        final_privileged_n = ts.privileged_stats.normalise(finished.obs["privileged_state"])
+        alive = 1.0 - finished.info["fell"]  # a fall is terminal; a time-out bootstraps
+        value = critic.apply(ts.params["critic"], privileged_n)
+        next_value = critic.apply(ts.params["critic"], final_privileged_n) * alive
+        if args.hinf_loss:
+            cost_value = cost_critic.apply(ts.params["cost_critic"], privileged_n)
+            next_cost_value = cost_critic.apply(ts.params["cost_critic"], final_privileged_n) * alive
+        else:
+            cost_value = next_cost_value = jnp.zeros_like(value)
+
+        transition = Transition(
+            obs=env_state.obs["state"],
+            privileged_obs=env_state.obs["privileged_state"],
+            action=action,
+            log_prob=gaussian_log_prob(action, mean, log_std),
+            action_mean=mean,
+            value=value,
+            cost_value=cost_value,
+            next_value=next_value,
+            next_cost_value=next_cost_value,
+            reward=finished.reward,
+            cost=finished.info["cost"],
+            done=finished.done,
+            force_norm=jnp.linalg.norm(finished.info["disturbance"], axis=-1)
+            / max(args.max_force, 1e-9),
+            disturber_sample=d_sample,
+            disturber_log_prob=d_log_prob,
+        )
+        episode_return = episode_return + finished.reward
+        episode_length = episode_length + 1
+        # info["stood_up"] drops to 0 on a fall, so the episode keeps its own "ever stood up"
+        episode_stood_up = jnp.maximum(episode_stood_up, finished.info["stood_up"])
+        ended = (finished.done, episode_return, episode_length, finished.info["fell"],
+                 episode_stood_up, finished.info["stood_up"], finished.info["task_reward"],
+                 finished.metrics)
+        episode_return = episode_return * (1.0 - finished.done)
+        episode_length = episode_length * (1.0 - finished.done)
+        episode_stood_up = episode_stood_up * (1.0 - finished.done)
+        return (next_state, episode_return, episode_length, episode_stood_up, rng), (
+            transition, ended)
+
+    carry = (ts.env_state, ts.episode_return, ts.episode_length, ts.episode_stood_up, rng)
+    (env_state, episode_return, episode_length, episode_stood_up, rng), (
+        transitions, ended) = jax.lax.scan(step, carry, None, length=args.rollout_length)
+    ts = ts.replace(env_state=env_state, episode_return=episode_return,
+                    episode_length=episode_length, episode_stood_up=episode_stood_up, rng=rng)
+    return ts, transitions, ended
+
+
+# ---------------------------------------------------------------------------------------------
+# Advantages: one GAE, used for the reward (A, targets of V) and for the cost (targets of V_cost)
+# ---------------------------------------------------------------------------------------------
+
+
+def gae(rewards, values, next_values, dones, gamma, gae_lambda):
+    """Generalised advantage estimation over a rollout; all arrays (T, N).
+
+    next_values[t] is V(s_t+1) of the step's own successor: zero after a fall, the final
+    state's value at a time-out (truncation bootstraps), V(s_t+1) otherwise. The recursion
+    stops at every episode end. Returns (advantages, value targets).
+    """
+    deltas = rewards + gamma * next_values - values
+
+    def backward(next_advantage, x):
+        delta, done = x
+        advantage = delta + gamma * gae_lambda * (1.0 - done) * next_advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, dones),
+                                 reverse=True)
+    return advantages, advantages + values
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses
+# ---------------------------------------------------------------------------------------------
+
+
+def clipped_surrogate(ratio, advantage, clip_coef):
+    """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
+    return jnp.mean(jnp.minimum(ratio * advantage,
+                                jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
+
+
+def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
+    """h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1): the per-step H-infinity
+    constraint of Section 4.2 (the "flexible substitute", required > 0 on average)."""
+    return eta * force_norm - cost + cost_value - next_cost_value
+
+
+def hinf_loss(ratio, h, clip_coef):
+    """L_Hinf(pi) = E[eta ||d|| - C_pi + V_cost(s) - V_cost(s')], made a function of pi.
+
+    The paper writes L_Hinf with C_pi, which depends on pi only through the actions taken, so
+    as written it has no gradient. As PPO does for the advantage, the per-step h_t of the
+    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way;
+    at ratio = 1 it equals the rollout mean of h_t, which drives the dual update of lambda.
+    """
+    return clipped_surrogate(ratio, h, clip_coef)
+
+
+def clipped_value_loss(value, old_value, target, clip_coef):
+    clipped = old_value + jnp.clip(value - old_value, -clip_coef, clip_coef)
+    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
+
+
+def actor_critic_loss(params, batch, networks, ts_stats, lam, args):
+    """-(L_PPO_actor + lambda L_Hinf) + value losses - entropy bonus, on one minibatch
+    (Eq. 12: pi = argmax L_PPO_actor(pi) + lambda L_Hinf(pi))."""
+    actor, critic, cost_critic, _ = networks
+    obs_stats, privileged_stats = ts_stats
+    obs_n = obs_stats.normalise(batch["obs"])
+    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
+    mean, log_std = actor.apply(params["actor"], obs_n)
+    log_prob = gaussian_log_prob(batch["action"], mean, log_std)
+    ratio = jnp.exp(log_prob - batch["log_prob"])
+    advantage = batch["advantage"]  # normalised over the rollout
+    ppo_objective = clipped_surrogate(ratio, advantage, args.clip_coef)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+
+    value = critic.apply(params["critic"], privileged_n)
+    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
+    metrics = {}
+    if args.hinf_loss:
+        l_hinf = hinf_loss(ratio, batch["h"], args.clip_coef)
+        cost_value = cost_critic.apply(params["cost_critic"], privileged_n)
+        cost_value_loss = clipped_value_loss(cost_value, batch["cost_value"],
+                                             batch["cost_return"], args.clip_coef)
+        objective = ppo_objective + lam * l_hinf
+        metrics.update(l_hinf_surrogate=l_hinf, cost_value_loss=cost_value_loss)
+        value_loss = value_loss + cost_value_loss
+    else:
+        objective = ppo_objective
+    loss = -objective + args.vf_coef * value_loss - args.ent_coef * entropy
+    kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
+    metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
+                   clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
+    return loss, metrics
+
+
+def disturber_advantage(cost, force_norm, eta):
+    """The disturber's advantage C_t - eta ||d_t|| (Section 4.2), normalised over the rollout."""
+    advantage = cost - eta * force_norm
+    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+
+
+def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, args):
+    """-L_disturber: the PPO-clip surrogate of the disturber with advantage C_t - eta ||d_t||
+    (Eq. 10; the paper models the disturber as a one-step decision problem, Section 4.1)."""
+    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
+    mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
+    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
+    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    loss = -objective - args.disturber_ent_coef * entropy
+    return loss, {"disturber_objective": objective, "disturber_entropy": entropy}
+
+
+# ---------------------------------------------------------------------------------------------
+# Update: epochs x minibatches, then the dual step for lambda and the eta average
+# ---------------------------------------------------------------------------------------------
+
+
+def adapt_learning_rate(learning_rate, kl, desired_kl):
+    """The lab's adaptive-KL schedule: /1.5 when KL > 2 x target, x1.5 when KL < target / 2."""
+    if not desired_kl > 0:
+        return learning_rate
+    learning_rate = jnp.where(kl > 2.0 * desired_kl, learning_rate / 1.5, learning_rate)
+    learning_rate = jnp.where(kl < 0.5 * desired_kl, learning_rate * 1.5, learning_rate)
+    return jnp.clip(learning_rate, 1e-5, 1e-2)
+
+
+def dual_update(lam, mean_h, alpha):
+    """lambda <- max(0, lambda - alpha L_Hinf) (Algorithm 1; dual gradient descent keeps
+    lambda >= 0: it grows while the constraint E[h] > 0 is violated, shrinks while it holds)."""
+    return jnp.maximum(0.0, lam - alpha * mean_h)
+
+
+def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
+    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    skipped = force_norm_sum < min_mean_force_norm * num_steps
+    ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
+    return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
+
+
+def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: Transition):
+    """PPO on the actor and critics, PPO on the disturber, then lambda and eta."""
+    _, _, _, disturber_net = networks
+    advantages, returns = gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
+                              args.gae_lambda)
+    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    batch = {
+        "obs": tr.obs, "privileged_obs": tr.privileged_obs, "action": tr.action,
+        "log_prob": tr.log_prob, "action_mean": tr.action_mean, "value": tr.value,
+        "return": returns, "advantage": advantages,
+    }
+    h = jnp.zeros_like(tr.cost)
+    if args.hinf_loss:
+        _, cost_returns = gae(tr.cost, tr.cost_value, tr.next_cost_value, tr.done,
+                              args.cost_gamma, args.gae_lambda)
+        h = hinf_term(ts.eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+        batch.update(cost_value=tr.cost_value, cost_return=cost_returns, h=h)
+    if args.disturber == "learned":
+        batch.update(disturber_sample=tr.disturber_sample,
+                     disturber_log_prob=tr.disturber_log_prob,
+                     disturber_advantage=disturber_advantage(tr.cost, tr.force_norm, ts.eta))
+    batch_size = args.num_envs * args.rollout_length
+    batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
+    # the actor's log std is state-independent: pi_old's is the parameter before the update
+    batch["action_log_std"] = jnp.broadcast_to(
+        ts.params["actor"]["params"]["log_std"], batch["action"].shape)
+    stats = (ts.obs_stats, ts.privileged_stats)
+    minibatch_size = batch_size // args.num_minibatches
+
+    def minibatch_step(carry, minibatch):
+        params, opt_state, d_params, d_opt_state, learning_rate = carry
+        grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
+            params, minibatch, networks, stats, ts.lam, args)
+        learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
+        opt_state.hyperparams["learning_rate"] = learning_rate
+        updates, opt_state = optimiser.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        if args.disturber == "learned":
+            d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
+                d_params, minibatch, disturber_net, ts.privileged_stats, args)
+            d_updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
+            d_params = optax.apply_updates(d_params, d_updates)
+            metrics.update(d_metrics)
+        return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
+
+    def epoch(carry, rng):
+        permutation = jax.random.permutation(rng, batch_size)
+        minibatches = jax.tree.map(
+            lambda x: x[permutation].reshape((args.num_minibatches, minibatch_size) + x.shape[1:]),
+            batch)
+        return jax.lax.scan(minibatch_step, carry, minibatches)
+
+    rng, epoch_rng = jax.random.split(ts.rng)
+    carry = (ts.params, ts.opt_state, ts.disturber_params, ts.disturber_opt_state,
+             ts.learning_rate)
+    carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(epoch_rng, args.update_epochs))
+    params, opt_state, d_params, d_opt_state, learning_rate = carry
+    metrics = jax.tree.map(jnp.mean, metrics)
+
+    # --- Algorithm 1, last lines: lambda's dual step and the eta average
+    mean_h = jnp.mean(h)
+    lam = dual_update(ts.lam, mean_h, args.alpha) if args.hinf_loss else ts.lam
+    eta, eta_skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
+                                  tr.cost.size, args.eta_min_force_norm)
+    metrics.update(l_hinf=mean_h, eta_update_skipped=eta_skipped.astype(jnp.float32),
+                   value_mean=jnp.mean(tr.value))
+
+    ts = ts.replace(params=params, opt_state=opt_state, disturber_params=d_params,
+                    disturber_opt_state=d_opt_state, learning_rate=learning_rate, lam=lam,
+                    eta=eta, rng=rng,
+                    obs_stats=ts.obs_stats.update(tr.obs),
+                    privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
+    return ts, metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# Train step: rollout + advantages + update, jitted once
+# ---------------------------------------------------------------------------------------------
+
+
+def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser):
+    def train_step(ts: TrainState):
+        ts, transitions, ended = rollout(args, batched_env, networks, ts)
+        ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
+        (done, episode_return, episode_length, fell, episode_stood_up, stood_up, task_reward,
+         reward_terms) = ended
+        episodes = jnp.sum(done)
+
+        def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
+            return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
+
+        finite = jnp.array(True)
+        for leaf in jax.tree.leaves((ts.params, ts.disturber_params)):
+            finite &= jnp.all(jnp.isfinite(leaf))
+        metrics.update(
+            episodes=episodes,
+            episode_return=per_episode(episode_return),
+            episode_length_s=per_episode(episode_length) * batched_env.env.dt,
+            fall_fraction=per_episode(fell),  # = falls per episode: a fall ends the episode
+            episode_stood_up=per_episode(episode_stood_up),  # ended episodes that stood up
+            reward=jnp.mean(transitions.reward),
+            task_reward=jnp.mean(task_reward),
+            stood_up=jnp.mean(stood_up),  # fraction of env steps up on the hind legs
+            # Table 1's r_ori in [0, 1] (1: body x-axis along v*), from its dt-scaled term
+            r_ori=jnp.mean(reward_terms["orientation"])
+            / (REWARD_SCALES["orientation"] * batched_env.env.dt),
+            cost=jnp.mean(transitions.cost),
+            force_N=jnp.mean(transitions.force_norm) * args.max_force,
+            eta=ts.eta,
+            lam=ts.lam,
+            learning_rate=ts.learning_rate,
+            finite=finite & jnp.isfinite(metrics["value_loss"]),
+        )
+        # each Table 1 term's mean contribution per step (scale x dt x term)
+        metrics.update({f"reward_terms/{name}": jnp.mean(value)
+                        for name, value in reward_terms.items()})
+        return ts.replace(iteration=ts.iteration + 1), metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_training(args: Args):
+    """The env, its batched wrapper, the four networks and the two optimisers of a run."""
+    env = A1BipedEnv(A1BipedConfig(max_force=args.max_force,
+                                   episode_length_s=args.episode_length_s))
+    batched_env = BatchedEnv(env, args.num_envs)
+    networks = make_networks(args, env)
+    optimiser = make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)
+    disturber_optimiser = make_optimiser(args.max_grad_norm)(
+        learning_rate=args.disturber_learning_rate)
+    return env, batched_env, networks, optimiser, disturber_optimiser
+
+
+def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser) -> TrainState:
+    actor, critic, cost_critic, disturber_net = networks
+    sizes = batched_env.env.observation_size
+    obs_size, privileged_size = sizes["state"][0], sizes["privileged_state"][0]
+    rng = jax.random.PRNGKey(args.seed)
+    rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
+    params = {
+        "actor": actor.init(k_actor, jnp.zeros((1, obs_size))),
+        "critic": critic.init(k_critic, jnp.zeros((1, privileged_size))),
+        "cost_critic": cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
+    }
+    disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
+    return TrainState(
+        params=params,
+        opt_state=optimiser.init(params),
+        disturber_params=disturber_params,
+        disturber_opt_state=disturber_optimiser.init(disturber_params),
+        obs_stats=RunningStats.create(obs_size),
+        privileged_stats=RunningStats.create(privileged_size),
+        eta=jnp.float32(args.eta),
+        lam=jnp.float32(args.lambda_init),
+        learning_rate=jnp.float32(args.learning_rate),
+        env_state=jax.jit(batched_env.reset)(k_env),
+        episode_return=jnp.zeros(args.num_envs),
+        episode_length=jnp.zeros(args.num_envs),
+        episode_stood_up=jnp.zeros(args.num_envs),
+        iteration=jnp.int32(0),
+        rng=rng,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging and checkpoints
+# ---------------------------------------------------------------------------------------------
+
+
+class Logger:
+    """One line to stdout every log_every iterations, every iteration to
+    runs/{run_name}/metrics.jsonl, and to wandb with --track."""
+
+    def __init__(self, args: Args, run_dir: str):
+        self.args = args
+        self.file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+        self.wandb = None
+        if args.track:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    name=args.run_name, config=dataclasses.asdict(args),
+                                    dir=run_dir, resume="allow")
+
+    def log(self, iteration: int, metrics: dict):
+        record = {"iteration": iteration, **metrics}
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.wandb is not None:
+            self.wandb.log(metrics, step=iteration)
+        if iteration % self.args.log_every == 0 or iteration == self.args.iterations:
+            ret, length = metrics["episode_return"], metrics["episode_length_s"]
+            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
+                  f"{metrics['steps_per_s']:7,.0f} sps | return "
+                  f"{'   -  ' if ret is None else f'{ret:6.2f}'} | len "
+                  f"{'  -  ' if length is None else f'{length:5.1f}'} s | up "
+                  f"{metrics['stood_up']:.2f} | r_ori {metrics['r_ori']:.3f} | task "
+                  f"{metrics['task_reward']:.3f} | cost {metrics['cost']:.3f} | |d| "
+                  f"{metrics['force_N']:4.1f} N | eta {metrics['eta']:.3f} | lambda "
+                  f"{metrics['lam']:.3f} | L_Hinf {metrics['l_hinf']:+.3f} | kl "
+                  f"{metrics['kl']:.4f}", flush=True)
+
+    def close(self):
+        self.file.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def flatten_with_names(tree) -> dict:
+    return {jax.tree_util.keystr(path): np.asarray(leaf)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def write_npz(path: str, arrays: dict):
+    """Plain arrays in one .npz (no pickle), written to a temporary file and then renamed, so
+    that a run killed while saving keeps its previous file."""
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def read_npz(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise UserError(f"--resume: no checkpoint at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception:  # a truncated or foreign file
+        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+
+
+def save_checkpoint(path: str, ts: TrainState, args: Args):
+    """Everything needed to resume, with the run's arguments as a JSON string."""
+    arrays = flatten_with_names(jax.device_get(ts))
+    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
+    write_npz(path, arrays)
+
+
+def save_policy(path: str, ts: TrainState, args: Args, env: A1BipedEnv):
+    """Policy-only file for evaluation and export: actor weights, the actor observation's
+    normaliser, and what a user needs to run it (JSON in "__meta__")."""
+    arrays = {f"actor{k}": v for k, v in flatten_with_names(jax.device_get(ts.params["actor"])).items()}
+    arrays["obs_mean"] = np.asarray(ts.obs_stats.mean)
+    arrays["obs_var"] = np.asarray(ts.obs_stats.var)
+    meta = {
+        "script": os.path.basename(__file__), "robot": "a1_biped", "iteration": int(ts.iteration),
+        "actor_hidden": list(args.actor_hidden), "activation": "elu",
+        "obs_size": int(env.observation_size["state"][0]), "action_size": env.action_size,
+        "history_length": env.config.history_length, "action_scale": env.config.action_scale,
+        "control_dt": env.dt, "normaliser_clip": 10.0,
+        "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
+    }
+    arrays["__meta__"] = np.array(json.dumps(meta))
+    write_npz(path, arrays)
+
+
+def load_checkpoint(path: str, template: TrainState) -> TrainState:
+    """Fill the template's leaves from a checkpoint, checking every name and shape."""
+    stored = read_npz(path)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for key_path, leaf in paths:
+        name = jax.tree_util.keystr(key_path)
+        if name not in stored or stored[name].shape != np.shape(leaf):
+            raise UserError(f"--resume: {path} does not match this run's configuration "
+                            f"(entry {name!r} missing or of another shape)")
+        leaves.append(jnp.asarray(stored[name], dtype=jnp.asarray(leaf).dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def read_checkpoint_args(path: str) -> Args:
+    stored = read_npz(path)
+    try:
+        args = json.loads(str(stored["__args__"]))
+        args["actor_hidden"] = tuple(args["actor_hidden"])
+        args["critic_hidden"] = tuple(args["critic_hidden"])
+        return Args(**args)
+    except Exception:
+        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------------------
+
+
+def to_python(metrics: dict) -> dict:
+    out = {}
+    for key, value in metrics.items():
+        value = float(value)
+        out[key] = value if math.isfinite(value) else None
+    return out
+
+
+def main(args: Args) -> dict:
+    """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
+    if args.resume:
+        resume_path, iterations = args.resume, args.iterations
+        args = read_checkpoint_args(resume_path)
+        args.resume, args.iterations = resume_path, iterations  # a resumed run may run longer
+    args = validate(args)
+    run_dir = os.path.join("runs", args.run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+
+    env, batched_env, networks, optimiser, disturber_optimiser = make_training(args)
+    ts = init_train_state(args, batched_env, networks, optimiser, disturber_optimiser)
+    if args.resume:
+        ts = load_checkpoint(args.resume, ts)
+        print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
+    train_step = make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
+
+    checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
+    policy_path = os.path.join(run_dir, "policy.npz")
+    stop = {"signal": None}
+
+    def save(ts):
+        save_checkpoint(checkpoint_path, ts, args)
+        save_policy(policy_path, ts, args, env)
+
+    def request_stop(signum, _frame):
+        # finish the running iteration, then save; a second Ctrl-C aborts at once
+        stop["signal"] = signum
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print(f"signal {signum}: saving after this iteration", flush=True)
+
+    previous_handlers = {sig: signal.signal(sig, request_stop)
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+    logger = Logger(args, run_dir)
+    print(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
+          f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
+    steps_per_iteration = args.num_envs * args.rollout_length
+    metrics = {}
+    start_iteration = int(ts.iteration)
+    try:
+        while int(ts.iteration) < args.iterations and stop["signal"] is None:
+            started = time.time()
+            ts, device_metrics = train_step(ts)
+            metrics = to_python(jax.device_get(device_metrics))
+            iteration = int(ts.iteration)
+            if not metrics.pop("finite"):
+                raise FloatingPointError(
+                    f"NaN or inf in losses or parameters at iteration {iteration}; stopping. "
+                    f"The last good checkpoint is {checkpoint_path} (if one was written).")
+            elapsed = time.time() - started
+            metrics.update(env_steps=iteration * steps_per_iteration,
+                           steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
+            if iteration == start_iteration + 1:
+                print(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
+            logger.log(iteration, metrics)
+            if iteration % args.save_every == 0 or iteration == args.iterations:
+                save(ts)
+    finally:
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
+        logger.close()
+    if stop["signal"] is not None:
+        save(ts)
+        print(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
+              f"checkpoint saved to {checkpoint_path}", flush=True)
+    else:
+        print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
+              f"policy {policy_path}", flush=True)
+    if metrics:
+        print(f"last iteration: stood up {metrics['stood_up']:.2f}, r_ori "
+              f"{metrics['r_ori']:.3f}, task reward {metrics['task_reward']:.3f}, cost "
+              f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
+              f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}", flush=True)
+    return metrics
+
+
+def cli() -> int:
+    import tyro
+
+    args = tyro.cli(Args)
+    try:
+        main(args)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except FloatingPointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
