@@ -62,8 +62,13 @@ class Args:
     """path of a checkpoint (.npz) to continue from; its run's arguments are used"""
 
     # --- environment
-    terrain: str = "flat"
-    """floor of the training env"""
+    terrain: str = "curriculum"
+    """floor of the training env: curriculum (the paper's map of slopes, stairs and discrete
+    height fields, levels following each robot's progress) | flat | one tile type at
+    --terrain-difficulty (slope_up, slope_down, rough_slope_up, rough_slope_down, stairs_up,
+    stairs_down, discrete)"""
+    terrain_difficulty: float = 0.5
+    """difficulty in [0, 1] of a single-tile-type terrain"""
     num_envs: int = 4096
     """parallel environments (the paper: 4096)"""
     episode_length_s: float = 20.0
@@ -168,6 +173,11 @@ def validate(args: Args) -> Args:
                  "disturber_init_std", "episode_length_s"):
         if not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
+    if args.terrain not in terrain.TERRAIN_NAMES:  # (the module is imported below Args)
+        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; "
+                        f"choose one of {', '.join(terrain.TERRAIN_NAMES)}")
+    if not 0.0 <= args.terrain_difficulty <= 1.0:
+        raise UserError(f"--terrain-difficulty: must be in [0, 1], got {args.terrain_difficulty}")
     if args.run_name is None:
         variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
         args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
@@ -182,7 +192,7 @@ import optax  # noqa: E402
 from flax import linen as nn  # noqa: E402
 from flax import struct  # noqa: E402
 
-from envs import AliengoConfig, AliengoEnv, disturbance  # noqa: E402
+from envs import AliengoConfig, AliengoEnv, disturbance, terrain  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Environment wrapper: batching, auto-reset, the disturbance field
@@ -200,10 +210,14 @@ class BatchedEnv:
     """num_envs copies of the env stepped together, each reset when its episode ends.
 
     Resetting every environment at every step (and selecting) would cost about as much as
-    a physics step; instead a fresh reset state per environment is drawn once per rollout and
-    swapped in where an episode ends. An environment that ends two episodes within one
-    rollout (100 steps = 2 s) starts both from the same draw.
+    a physics step; instead fresh reset states are drawn once per rollout and swapped in where
+    an episode ends. With the terrain curriculum, each environment gets three, on its terrain
+    column one level down, on the same level and one level up (a random level above the top),
+    and the curriculum's verdict on the finished episode picks one. An environment that ends
+    two episodes within one rollout (100 steps = 2 s) starts both from the same draws.
     """
+
+    CURRICULUM_MOVES = (-1, 0, 1)  # the fresh states' levels relative to the current one
 
     def __init__(self, env: AliengoEnv, num_envs: int):
         self.env = env
@@ -212,6 +226,20 @@ class BatchedEnv:
     def reset(self, rng):
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
+    def fresh_states(self, state, rng):
+        """Reset states to swap in during the coming rollout: (num_envs, ...) without the
+        curriculum, (3, num_envs, ...) with it (CURRICULUM_MOVES)."""
+        if not self.env.curriculum:
+            return self.reset(rng)
+        level, column = state.info["terrain_level"], state.info["terrain_column"]  # (N,)
+        k_level, k_reset = jax.random.split(rng)
+        moves = jnp.array(self.CURRICULUM_MOVES)[:, None]  # (3, 1)
+        levels = terrain.next_level(level[None], moves, self.env.terrain_map.num_levels,
+                                    k_level)  # (3, N)
+        columns = jnp.broadcast_to(column, levels.shape)
+        keys = jax.random.split(k_reset, levels.shape)  # (3, N) keys
+        return jax.vmap(jax.vmap(self.env.reset_on_tile))(keys, levels, columns)
+
     def step(self, state, action, force, fresh):
         """Returns (state to continue from, the finished step's state before any reset).
 
@@ -219,6 +247,9 @@ class BatchedEnv:
         """
         state = state.replace(info={**state.info, "disturbance": force})
         finished = jax.vmap(self.env.step)(state, action)
+        if self.env.curriculum:  # where each finished episode sends its robot
+            pick = jax.vmap(self.env.curriculum_move)(finished) + 1  # (num_envs,) into fresh
+            fresh = jax.tree.map(lambda x: x[pick, jnp.arange(self.num_envs)], fresh)
         continuing = tree_where(finished.done > 0, fresh, finished)
         return continuing, finished
 
@@ -317,7 +348,7 @@ class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
 
     obs: jnp.ndarray  # (N, 270) actor observation, raw
-    privileged_obs: jnp.ndarray  # (N, 73) critic / disturber observation, raw
+    privileged_obs: jnp.ndarray  # (N, 260) critic / disturber observation, raw
     action: jnp.ndarray  # (N, 12)
     log_prob: jnp.ndarray  # (N,) log pi_old(a|s)
     action_mean: jnp.ndarray  # (N, 12) pi_old's mean, for the KL
@@ -391,7 +422,7 @@ def rollout(args, batched_env, networks, ts: TrainState):
     finished-episode statistics)."""
     actor, critic, cost_critic, disturber_net = networks
     rng, reset_rng = jax.random.split(ts.rng)
-    fresh = batched_env.reset(reset_rng)  # swapped in where an episode ends (see BatchedEnv)
+    fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
 
     def step(carry, _):
         env_state, episode_return, episode_length, rng = carry
@@ -693,6 +724,7 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
             eta=ts.eta,
             lam=ts.lam,
             learning_rate=ts.learning_rate,
+            terrain_level=jnp.mean(ts.env_state.info["terrain_level"].astype(jnp.float32)),
             finite=finite & jnp.isfinite(metrics["value_loss"]),
         )
         # each Table 2 term's mean contribution per step (scale x dt x term)
@@ -705,7 +737,8 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
 
 def make_training(args: Args):
     """The env, its batched wrapper, the four networks and the two optimisers of a run."""
-    env = AliengoEnv(AliengoConfig(terrain=args.terrain, max_force=args.max_force,
+    env = AliengoEnv(AliengoConfig(terrain=args.terrain, terrain_difficulty=args.terrain_difficulty,
+                                   max_force=args.max_force,
                                    episode_length_s=args.episode_length_s))
     batched_env = BatchedEnv(env, args.num_envs)
     networks = make_networks(args, env)
@@ -778,7 +811,8 @@ class Logger:
                   f"{'   -  ' if ret is None else f'{ret:6.2f}'} | task {metrics['task_reward']:.3f}"
                   f" | cost {metrics['cost']:.3f} | |d| {metrics['force_N']:5.1f} N | eta "
                   f"{metrics['eta']:.3f} | lambda {metrics['lam']:.3f} | L_Hinf "
-                  f"{metrics['l_hinf']:+.3f} | kl {metrics['kl']:.4f}", flush=True)
+                  f"{metrics['l_hinf']:+.3f} | kl {metrics['kl']:.4f} | level "
+                  f"{metrics['terrain_level']:.2f}", flush=True)
 
     def close(self):
         self.file.close()

@@ -6,6 +6,10 @@ reference: the ratio is what the env's PD loop, rewards, observations and random
 Each figure is the median of --repeats timed calls of a `lax.scan` of --unroll steps.
 
     python benchmarks/env_throughput.py --batch-sizes 1 32 128 512
+    python benchmarks/env_throughput.py --batch-sizes 128 --terrains flat curriculum
+
+With several --terrains, each batch size runs every terrain in turn (same process) and the
+last table gives each terrain's env steps/s as a ratio to the first's.
 """
 
 from __future__ import annotations
@@ -77,17 +81,30 @@ def main():
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32, 128, 512])
     parser.add_argument("--unroll", type=int, default=50, help="env steps per timed call")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--terrains", nargs="+", default=["flat"],
+                        help="AliengoConfig.terrain values, e.g. flat curriculum")
     args = parser.parse_args()
-    env = AliengoEnv(AliengoConfig())
-    print("| batch | env steps/s | physics steps/s | bare mjx.step steps/s | env / bare "
-          "| compile (s) |")
-    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+    envs = {name: AliengoEnv(AliengoConfig(terrain=name)) for name in args.terrains}
+    print("| terrain | batch | env steps/s | physics steps/s | bare mjx.step steps/s "
+          "| env / bare | compile (s) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    results = {}
     for b in args.batch_sizes:
-        r = measure(env, b, args.unroll, args.repeats)
-        ratio = r["physics_steps_per_s"] / r["bare_physics_steps_per_s"]
-        print(f"| {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} "
-              f"| {r['bare_physics_steps_per_s']:,.0f} | {ratio:.2f} | {r['compile_s']:.1f} |",
-              flush=True)
+        for name, env in envs.items():
+            r = results[name, b] = measure(env, b, args.unroll, args.repeats)
+            ratio = r["physics_steps_per_s"] / r["bare_physics_steps_per_s"]
+            print(f"| {name} | {r['batch']} | {r['env_steps_per_s']:,.0f} "
+                  f"| {r['physics_steps_per_s']:,.0f} | {r['bare_physics_steps_per_s']:,.0f} "
+                  f"| {ratio:.2f} | {r['compile_s']:.1f} |", flush=True)
+    if len(envs) > 1:
+        first = args.terrains[0]
+        print(f"\n| batch | " + " | ".join(f"{name} / {first}" for name in args.terrains[1:])
+              + " |")
+        print("| ---: |" + " ---: |" * (len(envs) - 1))
+        for b in args.batch_sizes:
+            ratios = [results[name, b]["env_steps_per_s"] / results[first, b]["env_steps_per_s"]
+                      for name in args.terrains[1:]]
+            print(f"| {b} | " + " | ".join(f"{x:.2f}" for x in ratios) + " |")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ What a step does (50 Hz policy, 4 physics substeps of 5 ms):
   cost               R_task_max - task_reward, in [0, R_task_max]
   truncation         1.0 when the episode ended by time-out (bootstrap from the last state)
   fell               1.0 when it ended by a fall (no bootstrap)
+  terrain_level, terrain_column   the tile the episode started on (envs/terrain.py)
 `state.metrics` holds every reward term's contribution (scale * dt * raw term) by name; the
 reward is their sum, clipped at zero with `only_positive_rewards` (the default).
 """
@@ -39,6 +40,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from envs import disturbance, randomisation, rewards, terrain
+from envs.terrain import TerrainMapConfig
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 SCENE_XML = os.path.join(ASSETS, "scene_aliengo.xml")
@@ -96,6 +98,9 @@ PRIVILEGED_LAYOUT = (
     ("motor_strength", 12),  # factor - 1
     ("base_height", 1),  # m above the ground under the base
     ("foot_contacts", 4),  # 1.0 where a foot touches the ground
+    # base z - ground z - base_height_target at terrain.HEIGHT_SAMPLE_POINTS (yaw frame),
+    # clipped to +-1 m: 0 everywhere for a robot standing on flat ground
+    ("height_samples", len(terrain.HEIGHT_SAMPLE_POINTS)),
 )
 
 
@@ -113,7 +118,11 @@ def privileged_slice(name: str) -> slice:
 class AliengoConfig:
     """Everything that changes what the env simulates. Validated on construction."""
 
+    # "flat", "curriculum" (the training map of envs/terrain.py) or one tile type everywhere
+    # at terrain_difficulty (evaluation), e.g. "stairs_up".
     terrain: str = "flat"
+    terrain_difficulty: float = 0.5  # in [0, 1], for a single tile type
+    terrain_map: TerrainMapConfig = TerrainMapConfig()
     # Command ranges (min, max), sampled uniformly per episode and every command_resample_s.
     lin_vel_x: tuple[float, float] = (-1.0, 1.0)  # m/s
     lin_vel_y: tuple[float, float] = (-1.0, 1.0)  # m/s
@@ -156,6 +165,8 @@ class AliengoConfig:
             raise ValueError(
                 f"terrain: unknown terrain {self.terrain!r}; choose one of {terrain.TERRAIN_NAMES}"
             )
+        if not 0.0 <= self.terrain_difficulty <= 1.0:
+            raise ValueError(f"terrain_difficulty: must be in [0, 1], got {self.terrain_difficulty}")
         for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
             lo, hi = getattr(self, name)
             if lo > hi:
@@ -182,12 +193,15 @@ class AliengoConfig:
 
 
 def load_model(config: AliengoConfig, heightfield: terrain.HeightField) -> mujoco.MjModel:
-    """The scene with the floor's hfield sized and filled from `heightfield`."""
+    """The scene with the floor's hfield sized and filled from `heightfield` (metres)."""
     spec = mujoco.MjSpec.from_file(SCENE_XML)
+    elevation, size_z, z_offset, base_depth = terrain.hfield_model_data(heightfield)
     hfield = spec.hfields[0]
     hfield.nrow, hfield.ncol = heightfield.nrow, heightfield.ncol
-    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, 1.0, heightfield.base_depth]
-    hfield.userdata = heightfield.heights.astype(np.float32).ravel().tolist()
+    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, size_z, base_depth]
+    hfield.userdata = elevation.ravel().tolist()
+    floor = next(g for g in spec.geoms if g.name == "floor")
+    floor.pos = [0.0, 0.0, z_offset]
     spec.option.timestep = config.sim_dt
     return spec.compile()
 
@@ -216,7 +230,9 @@ class AliengoEnv(Env):
 
     def __init__(self, config: AliengoConfig = AliengoConfig()):
         self.config = config
-        self.heightfield = terrain.make_heightfield(config.terrain)
+        self.terrain_map = terrain.make_map(
+            config.terrain, config.terrain_difficulty, config.terrain_map)
+        self.heightfield = self.terrain_map.heightfield
         self.mj_model = load_model(config, self.heightfield)
         self.mjx_model = mjx.put_model(self.mj_model)
         m = self.mj_model
@@ -248,6 +264,10 @@ class AliengoEnv(Env):
         self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
 
         self.heights = jnp.asarray(self.heightfield.heights)
+        self.tile_origins = jnp.asarray(self.terrain_map.tile_origins)  # (levels, columns, 3)
+        self.curriculum = self.terrain_map.curriculum
+        self.max_init_level = (config.terrain_map.max_init_level if self.curriculum
+                               else self.terrain_map.num_levels - 1)
         self.episode_steps = int(round(config.episode_length_s / config.dt))
         self.command_resample_steps = int(round(config.command_resample_s / config.dt))
         self.R_task_max = R_TASK_MAX
@@ -337,6 +357,14 @@ class AliengoEnv(Env):
             last_action,
         ])
 
+    def _height_samples(self, data) -> jnp.ndarray:
+        """(187,) base height over the ground at the sample grid, less the target height."""
+        base = data.qpos[:3]
+        rot = quat_to_rot(data.qpos[3:7])
+        yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+        ground = self.ground_height(terrain.height_sample_points(base[:2], yaw))
+        return jnp.clip(base[2] - ground - self.config.base_height_target, -1.0, 1.0)
+
     def _privileged(self, proprio, kin, force, params, data) -> jnp.ndarray:
         """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only
         the simulator knows."""
@@ -350,6 +378,7 @@ class AliengoEnv(Env):
             "motor_strength": params["motor_strength"] - 1.0,
             "base_height": kin["height"][None],
             "foot_contacts": self._foot_contacts(data),
+            "height_samples": self._height_samples(data),
         }
         return jnp.concatenate([parts[name] for name, _ in PRIVILEGED_LAYOUT])
 
@@ -367,6 +396,15 @@ class AliengoEnv(Env):
 
     # ----------------------------------------------------------------- reset / step
     def reset(self, rng: jax.Array) -> State:
+        """A new episode on a random tile: levels up to max_init_level with the curriculum,
+        any tile without."""
+        k_level, k_column, rng = jax.random.split(rng, 3)
+        level = jax.random.randint(k_level, (), 0, self.max_init_level + 1)
+        column = jax.random.randint(k_column, (), 0, self.terrain_map.num_columns)
+        return self.reset_on_tile(rng, level, column)
+
+    def reset_on_tile(self, rng: jax.Array, level: jnp.ndarray, column: jnp.ndarray) -> State:
+        """A new episode at the centre of tile (level, column), facing a random yaw."""
         c = self.config
         k_params, k_joints, k_yaw, k_cmd, k_noise, rng = jax.random.split(rng, 6)
         if c.randomise:
@@ -379,7 +417,9 @@ class AliengoEnv(Env):
         lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
         q0 = jnp.clip(self.default_joint_pos * joint_factor, lo, hi)
         yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
-        spawn_xy = jnp.zeros(2)
+        level = jnp.asarray(level, jnp.int32)
+        column = jnp.asarray(column, jnp.int32)
+        spawn_xy = self.tile_origins[level, column, :2]
 
         # Place the base so that the lowest foot sits 5 mm above the ground under it.
         model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
@@ -415,6 +455,8 @@ class AliengoEnv(Env):
             "cost": jnp.float32(0.0),
             "truncation": jnp.float32(0.0),
             "fell": jnp.float32(0.0),
+            "terrain_level": level,
+            "terrain_column": column,
         }
         metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
         return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
@@ -522,3 +564,15 @@ class AliengoEnv(Env):
             metrics=contributions,
             info=info,
         )
+
+    # ----------------------------------------------------------------- terrain curriculum
+    def curriculum_move(self, state: State) -> jnp.ndarray:
+        """-1, 0 or +1: where the episode that `state` ends moves its robot's level
+        (terrain.curriculum_move on the distance from the tile centre); 0 without the
+        curriculum."""
+        if not self.curriculum:
+            return jnp.int32(0)
+        origin = self.tile_origins[state.info["terrain_level"], state.info["terrain_column"]]
+        distance = jnp.linalg.norm(state.pipeline_state.qpos[:2] - origin[:2])
+        command_distance = jnp.linalg.norm(state.info["command"][:2]) * self.config.episode_length_s
+        return terrain.curriculum_move(distance, command_distance, self.terrain_map.tile_size)

@@ -9,6 +9,7 @@ from envs import AliengoConfig
     "kwargs, field",
     [
         ({"terrain": "moon"}, "terrain"),
+        ({"terrain": "stairs_up", "terrain_difficulty": 1.5}, "terrain_difficulty"),
         ({"max_force": -1.0}, "max_force"),
         ({"lin_vel_x": (1.0, -1.0)}, "lin_vel_x"),
         ({"lin_vel_y": (0.5, 0.0)}, "lin_vel_y"),

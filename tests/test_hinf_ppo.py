@@ -177,8 +177,10 @@ def test_disturber_learns_to_push_towards_the_costly_direction():
 
 # ------------------------------------------------------------------------------- end to end
 
+# Flat floor: each configuration compiles for about a minute here, the map adds 20% to that;
+# one run below trains on the curriculum map.
 TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
-            actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1)
+            actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1, terrain="flat")
 TIMING_KEYS = {"steps_per_s", "iteration_s"}
 
 
@@ -209,7 +211,7 @@ VARIANT_FLAGS = {
     "ours-no-hinf": {"variant": "ours-no-hinf"},
     "ours-no-disturber": {"variant": "ours-no-disturber"},
     "baseline": {"variant": "baseline"},
-    "uniform": {"disturber": "uniform", "hinf_loss": False},
+    "ours-on-the-map": {"variant": "ours", "terrain": "curriculum"},
 }
 
 
@@ -224,7 +226,7 @@ def test_each_variant_trains_checkpoints_and_resumes(workdir, name):
         assert meta["iteration"] == 2 and data["obs_mean"].shape == (270,)
     log = read_log(name)
     assert [r["iteration"] for r in log] == [1, 2]
-    disturber, hinf = hp.VARIANTS.get(name, ("uniform", False))
+    disturber, hinf = hp.VARIANTS[VARIANT_FLAGS[name]["variant"]]
     forces = [r["force_N"] for r in log]
     if disturber == "curriculum":  # bound = 100 N x iteration / 2: 0 N, then up to 50 N
         assert forces[0] == 0.0 and 0.0 < forces[1] <= 50.0
@@ -232,6 +234,11 @@ def test_each_variant_trains_checkpoints_and_resumes(workdir, name):
         assert all(f > 1.0 for f in forces)
     lambdas = [r["lam"] for r in log]
     assert (lambdas[-1] != 1.0) == hinf  # lambda moves only with the H-infinity loss
+    levels = [r["terrain_level"] for r in log]  # the mean curriculum level, logged
+    if VARIANT_FLAGS[name].get("terrain") == "curriculum":
+        assert all(0.0 <= level <= 9.0 for level in levels) and max(levels) > 0.0
+    else:
+        assert levels == [0.0, 0.0]
 
     hp.main(hp.Args(resume=checkpoint, iterations=3))
     assert [r["iteration"] for r in read_log(name)] == [1, 2, 3]
@@ -285,6 +292,8 @@ def test_bad_input_is_one_clear_line(workdir):
     assert "--num-envs" in error_of(num_envs=9)
     assert "--variant" in error_of(variant="best")
     assert "--disturber" in error_of(disturber="wind")
+    assert "--terrain" in error_of(terrain="moon")
+    assert "--terrain-difficulty" in error_of(terrain_difficulty=-0.1)
     with open("corrupt.npz", "wb") as f:
         f.write(b"not a checkpoint")
     with pytest.raises(hp.UserError, match="not a checkpoint"):
