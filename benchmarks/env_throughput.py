@@ -84,7 +84,8 @@ def main():
     parser.add_argument("--terrains", nargs="+", default=["flat"],
                         help="AliengoConfig.terrain values, e.g. flat curriculum")
     args = parser.parse_args()
-    envs = {name: AliengoEnv(AliengoConfig(terrain=name)) for name in args.terrains}
+    terrains = list(dict.fromkeys(args.terrains))
+    envs = {name: AliengoEnv(AliengoConfig(terrain=name)) for name in terrains}
     print("| terrain | batch | env steps/s | physics steps/s | bare mjx.step steps/s "
           "| env / bare | compile (s) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
@@ -97,13 +98,13 @@ def main():
                   f"| {r['physics_steps_per_s']:,.0f} | {r['bare_physics_steps_per_s']:,.0f} "
                   f"| {ratio:.2f} | {r['compile_s']:.1f} |", flush=True)
     if len(envs) > 1:
-        first = args.terrains[0]
-        print(f"\n| batch | " + " | ".join(f"{name} / {first}" for name in args.terrains[1:])
+        first = terrains[0]
+        print(f"\n| batch | " + " | ".join(f"{name} / {first}" for name in terrains[1:])
               + " |")
         print("| ---: |" + " ---: |" * (len(envs) - 1))
         for b in args.batch_sizes:
             ratios = [results[name, b]["env_steps_per_s"] / results[first, b]["env_steps_per_s"]
-                      for name in args.terrains[1:]]
+                      for name in terrains[1:]]
             print(f"| {b} | " + " | ".join(f"{x:.2f}" for x in ratios) + " |")
 
 
