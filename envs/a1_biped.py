@@ -50,8 +50,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from envs import disturbance, randomisation, rewards, terrain
-from envs.aliengo import BOX_CORNER_SIGNS, quat_to_rot, yaw_quat
+from envs import legged, randomisation, rewards, terrain
+from envs.legged import BOX_CORNER_SIGNS, OBS_SCALES, PROPRIO_SIZE, quat_to_rot
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 SCENE_XML = os.path.join(ASSETS, "scene_a1.xml")
@@ -111,13 +111,8 @@ R_TASK_MAX = float(sum(TASK_REWARD_SCALES.values()))
 P_LINKS = ("trunk",) + tuple(f"{leg}_{part}" for part in ("thigh", "calf") for leg in LEGS)
 E_P_LINKS = tuple(f"{leg}_{part}" for part in ("thigh", "calf") for leg in FRONT_LEGS)
 
-# Observation scales (legged_gym's) and per-term uniform noise amplitudes, as for the Aliengo.
-OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "joint_pos": 1.0, "joint_vel": 0.05}
-COMMAND_SCALE = np.array([2.0, 2.0, 0.25], np.float32)
-NOISE = {"ang_vel": 0.2, "gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
+# Observations: the Aliengo's proprioceptive frame, scales and noise (envs/legged.py).
 FORCE_OBS_SCALE = 0.02  # 50 N (the biped's training maximum) -> 1.0 in the privileged obs
-
-PROPRIO_SIZE = 3 + 3 + 3 + 12 + 12 + 12  # command, ang vel, gravity, q - q0, qdot, last action
 # The privileged (critic and disturber) observation, in order: (name, size). The Aliengo's
 # flat-ground parts, plus the stood-up flag, which the fall termination depends on.
 PRIVILEGED_LAYOUT = (
@@ -134,12 +129,7 @@ PRIVILEGED_LAYOUT = (
 
 def privileged_slice(name: str) -> slice:
     """Where a part of PRIVILEGED_LAYOUT sits in obs["privileged_state"]."""
-    start = 0
-    for part, size in PRIVILEGED_LAYOUT:
-        if part == name:
-            return slice(start, start + size)
-        start += size
-    raise KeyError(name)
+    return legged.privileged_slice(PRIVILEGED_LAYOUT, name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,32 +188,17 @@ class A1BipedConfig:
         if self.terrain not in TERRAIN_NAMES:
             raise ValueError(
                 f"terrain: unknown terrain {self.terrain!r}; choose one of {TERRAIN_NAMES}")
-        for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
-            lo, hi = getattr(self, name)
-            if lo > hi:
-                raise ValueError(f"{name}: command range min {lo} > max {hi}")
-        if self.fixed_command is not None and len(self.fixed_command) != 3:
-            raise ValueError(f"fixed_command: needs (vx, vy, yaw_rate), got {self.fixed_command}")
-        if self.max_force < 0:
-            raise ValueError(f"max_force: must be >= 0 N, got {self.max_force}")
-        positive = ("command_resample_s", "episode_length_s", "action_scale", "action_clip",
-                    "kp", "sim_dt", "joint_pos_soft_limit", "stand_height")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        for name in ("obs_noise", "kd", "min_base_height", "min_standing_height"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        legged.validate_common(self)
+        if not self.stand_height > 0:
+            raise ValueError(f"stand_height: must be > 0, got {self.stand_height}")
+        if self.min_standing_height < 0:
+            raise ValueError(f"min_standing_height: must be >= 0, got {self.min_standing_height}")
         if not -1.0 <= self.stand_min_cos < 1.0:
             raise ValueError(f"stand_min_cos: must be in [-1, 1), got {self.stand_min_cos}")
         if self.min_standing_height >= self.stand_height:
             raise ValueError(
                 f"min_standing_height: {self.min_standing_height} m must be below stand_height "
                 f"{self.stand_height} m, or standing up would itself be a fall")
-        if self.history_length < 1:
-            raise ValueError(f"history_length: must be >= 1, got {self.history_length}")
-        if self.decimation < 1:
-            raise ValueError(f"decimation: must be >= 1, got {self.decimation}")
 
     @property
     def dt(self) -> float:
@@ -232,16 +207,8 @@ class A1BipedConfig:
 
 
 def load_model(config: A1BipedConfig, heightfield: terrain.HeightField) -> mujoco.MjModel:
-    """The scene with the floor's hfield sized and filled from `heightfield`, as the Aliengo's.
-    MuJoCo rescales hfield data to [0, 1]; a flat floor is all zeros, so that changes nothing."""
-    assert np.ptp(heightfield.heights) == 0, "only flat floors: data would be rescaled"
-    spec = mujoco.MjSpec.from_file(SCENE_XML)
-    hfield = spec.hfields[0]
-    hfield.nrow, hfield.ncol = heightfield.nrow, heightfield.ncol
-    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, 1.0, heightfield.base_depth]
-    hfield.userdata = heightfield.heights.astype(np.float32).ravel().tolist()
-    spec.option.timestep = config.sim_dt
-    return spec.compile()
+    """The scene with the floor's hfield sized and filled from `heightfield`, as the Aliengo's."""
+    return legged.load_scene(SCENE_XML, heightfield, config.sim_dt)
 
 
 def heading_yaw(rot: jnp.ndarray) -> jnp.ndarray:
@@ -284,24 +251,18 @@ class A1BipedEnv(Env):
         self.capsule_sizes = jnp.asarray(m.geom_size[self.capsule_geom_ids, :2], jnp.float32)
         self.extra_index = np.array([P_LINKS.index(name) for name in E_P_LINKS])
 
-        joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
-        self.qpos_index = np.array([m.jnt_qposadr[j] for j in joint_ids])
-        self.qvel_index = np.array([m.jnt_dofadr[j] for j in joint_ids])
-        assert list(self.qpos_index) == list(range(7, 19)), "joints must follow the free joint"
-        self.joint_range = np.array([m.jnt_range[j] for j in joint_ids], np.float32)  # (12, 2)
-        self.torque_limits = np.array(m.actuator_ctrlrange[:, 1], np.float32)  # (12,)
+        joints = legged.joint_tables(m, JOINT_NAMES, config.joint_pos_soft_limit)
+        self.joint_range = joints["joint_range"]  # (12, 2) rad
+        self.torque_limits = joints["torque_limits"]  # (12,) N m
+        self.soft_joint_pos_limits = joints["soft_joint_pos_limits"]  # (12, 2) rad
         self.default_joint_pos = jnp.asarray(DEFAULT_JOINT_POS)
-
-        middle = self.joint_range.mean(axis=1)
-        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.joint_pos_soft_limit
-        self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
 
         self.heights = jnp.asarray(self.heightfield.heights)
         self.episode_steps = int(round(config.episode_length_s / config.dt))
         self.command_resample_steps = int(round(config.command_resample_s / config.dt))
         self.R_task_max = R_TASK_MAX
         self._data_template = mjx.put_data(m, mujoco.MjData(m))
-        self._noise_scales = self._make_noise_scales()
+        self._noise_scales = legged.noise_scales(config.obs_noise)
 
     # ----------------------------------------------------------------- Brax Env properties
     @property
@@ -327,25 +288,6 @@ class A1BipedEnv(Env):
     def ground_height(self, xy: jnp.ndarray) -> jnp.ndarray:
         hf = self.heightfield
         return terrain.ground_height(self.heights, hf.half_size_x, hf.half_size_y, xy)
-
-    def _make_noise_scales(self) -> jnp.ndarray:
-        """Uniform noise amplitude for each entry of the proprioceptive frame."""
-        return jnp.concatenate([
-            jnp.zeros(3),  # commands
-            jnp.full(3, NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
-            jnp.full(3, NOISE["gravity"]),
-            jnp.full(12, NOISE["joint_pos"] * OBS_SCALES["joint_pos"]),
-            jnp.full(12, NOISE["joint_vel"] * OBS_SCALES["joint_vel"]),
-            jnp.zeros(12),  # last action
-        ]) * self.config.obs_noise
-
-    def _sample_command(self, rng: jax.Array) -> jnp.ndarray:
-        c = self.config
-        if c.fixed_command is not None:
-            return jnp.asarray(c.fixed_command, jnp.float32)
-        lo = jnp.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
-        hi = jnp.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
-        return jax.random.uniform(rng, (3,), jnp.float32, lo, hi)
 
     def _kinematics(self, data) -> dict:
         """Quantities every reward, observation and termination reads.
@@ -378,10 +320,7 @@ class A1BipedEnv(Env):
         }
 
     def _foot_contacts(self, data) -> jnp.ndarray:
-        """(4,) 1.0 where a foot touches the ground (within 1 cm), read geometrically."""
-        foot_pos = data.geom_xpos[self.foot_geom_ids]  # (4, 3)
-        clearance = foot_pos[:, 2] - self.ground_height(foot_pos[:, :2]) - self.foot_radius
-        return (clearance < 0.01).astype(jnp.float32)
+        return legged.foot_contacts(data, self.foot_geom_ids, self.foot_radius, self.ground_height)
 
     def _link_contacts(self, data) -> jnp.ndarray:
         """(len(P_LINKS),) 1.0 where a link of P_LINKS is at or below the ground: the trunk box
@@ -426,26 +365,16 @@ class A1BipedEnv(Env):
         return collapsed | came_down
 
     def _proprio(self, kin: dict, command: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
-        """(PROPRIO_SIZE,) one noise-free frame of what the robot itself can measure."""
-        return jnp.concatenate([
-            command * COMMAND_SCALE,
-            kin["ang_vel"] * OBS_SCALES["ang_vel"],
-            kin["gravity"],
-            (kin["q"] - self.default_joint_pos) * OBS_SCALES["joint_pos"],
-            kin["qd"] * OBS_SCALES["joint_vel"],
-            last_action,
-        ])
+        return legged.proprio_frame(kin, command, last_action, self.default_joint_pos)
 
     def _privileged(self, proprio, kin, force, params, foot_contacts, stood_up) -> jnp.ndarray:
         """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only
         the simulator knows."""
-        max_delay = max(1, self.config.randomisation.delay_substeps[1])
         parts = {
             "proprio": proprio,
             "lin_vel": kin["lin_vel"] * OBS_SCALES["lin_vel"],
             "disturbance": force * FORCE_OBS_SCALE,
-            "physics": jnp.stack([params["friction"], params["restitution"], params["kp_factor"],
-                                  params["kd_factor"], params["delay_substeps"] / max_delay]),
+            "physics": legged.physics_obs(params, self.config.randomisation.delay_substeps[1]),
             "motor_strength": params["motor_strength"] - 1.0,
             "base_height": kin["height"][None],
             "foot_contacts": foot_contacts,
@@ -457,9 +386,7 @@ class A1BipedEnv(Env):
                  history, rng):
         """Returns (obs dict, new history). The history holds noisy frames, newest last."""
         proprio = self._proprio(kin, command, last_action)
-        noise = jax.random.uniform(rng, proprio.shape, minval=-1.0, maxval=1.0)
-        noisy = proprio + noise * self._noise_scales
-        history = jnp.concatenate([history[1:], noisy[None]], axis=0)
+        history = legged.push_history(history, proprio, self._noise_scales, rng)
         obs = {
             "state": history.reshape(-1),
             "privileged_state": self._privileged(
@@ -473,55 +400,24 @@ class A1BipedEnv(Env):
         paper, the policy has to learn to stand up."""
         c = self.config
         k_params, k_joints, k_yaw, k_cmd, k_noise, rng = jax.random.split(rng, 6)
-        if c.randomise:
-            params = randomisation.sample_params(k_params, c.randomisation, 12)
-            joint_factor = jax.random.uniform(
-                k_joints, (12,), jnp.float32, *c.randomisation.initial_joint_factor)
-        else:
-            params = randomisation.nominal_params(12)
-            joint_factor = jnp.ones(12)
-        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-        q0 = jnp.clip(self.default_joint_pos * joint_factor, lo, hi)
+        params, q0 = legged.initial_pose(k_params, k_joints, c, self.default_joint_pos,
+                                         self.joint_range)
         yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
-
-        # Place the base so that the lowest foot sits 5 mm above the ground under it.
         model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
-        qpos = jnp.concatenate([jnp.zeros(3), yaw_quat(yaw), q0])
-        data = self._data_template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
-        data = mjx.kinematics(model, data)
-        foot_pos = data.geom_xpos[self.foot_geom_ids]
-        lift = jnp.max(self.ground_height(foot_pos[:, :2]) - foot_pos[:, 2]) + self.foot_radius
-        data = data.replace(qpos=qpos.at[2].set(lift + 0.005))
-        data = mjx.forward(model, data)
+        data = legged.spawn(model, self._data_template, jnp.zeros(2), yaw, q0,
+                            self.foot_geom_ids, self.foot_radius, self.ground_height)
 
-        command = self._sample_command(k_cmd)
+        command = legged.sample_command(k_cmd, c)
         zeros12 = jnp.zeros(12)
-        force = jnp.zeros(3)
         kin = self._kinematics(data)
         foot_contacts = self._foot_contacts(data)
         # Start the history with copies of the first frame, as if the robot had stood still.
         first = self._proprio(kin, command, zeros12)
         history = jnp.tile(first[None], (c.history_length, 1))
-        obs, history = self._observe(kin, command, zeros12, force, params, foot_contacts,
+        obs, history = self._observe(kin, command, zeros12, jnp.zeros(3), params, foot_contacts,
                                      jnp.float32(0.0), history, k_noise)
-        info = {
-            "rng": rng,
-            "command": command,
-            "disturbance": force,
-            "randomisation": params,
-            "episode_step": jnp.int32(0),
-            "last_action": zeros12,
-            "last_last_action": zeros12,
-            "last_joint_vel": jnp.zeros(12),
-            "obs_history": history,
-            "task_reward": jnp.float32(0.0),
-            "R_task_max": jnp.float32(self.R_task_max),
-            "cost": jnp.float32(0.0),
-            "truncation": jnp.float32(0.0),
-            "fell": jnp.float32(0.0),
-            "stood_up": jnp.float32(0.0),
-            "down": jnp.float32(0.0),
-        }
+        info = legged.initial_info(rng, command, params, history, self.R_task_max)
+        info.update(stood_up=jnp.float32(0.0), down=jnp.float32(0.0))
         metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
         return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
 
@@ -534,23 +430,9 @@ class A1BipedEnv(Env):
 
         # --- physics: PD control with delay, external force on the trunk
         model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
-        force = disturbance.clip_force_norm(info["disturbance"], c.max_force)  # (3,) N, world
-        data = state.pipeline_state
-        data = data.replace(
-            xfrc_applied=disturbance.apply_body_force(data.xfrc_applied, self.trunk_body_id, force))
-        previous_target = self.default_joint_pos + c.action_scale * info["last_action"]
-        target = self.default_joint_pos + c.action_scale * action
-        kp = c.kp * params["kp_factor"]
-        kd = c.kd * params["kd_factor"]
-
-        def substep(data, k):
-            q_target = jnp.where(k < params["delay_substeps"], previous_target, target)
-            tau = kp * (q_target - data.qpos[7:]) - kd * data.qvel[6:]
-            tau = jnp.clip(params["motor_strength"] * tau, -self.torque_limits, self.torque_limits)
-            return mjx.step(model, data.replace(ctrl=tau)), tau
-
-        data, torques = jax.lax.scan(substep, data, jnp.arange(c.decimation))
-        torque = torques[-1]  # (12,) N m, the last substep's, as legged_gym's rewards use
+        data, force, torque = legged.pd_physics(
+            model, state.pipeline_state, c, params, action, info["last_action"],
+            info["disturbance"], self.default_joint_pos, self.torque_limits, self.trunk_body_id)
 
         # --- contacts, read geometrically
         kin = self._kinematics(data)
@@ -606,28 +488,17 @@ class A1BipedEnv(Env):
 
         # --- commands: resampled every command_resample_s
         resample = (episode_step % self.command_resample_steps) == 0
-        command = jnp.where(resample, self._sample_command(k_cmd), command)
+        command = jnp.where(resample, legged.sample_command(k_cmd, c), command)
 
         stood_up = stood_up.astype(jnp.float32)
         obs, history = self._observe(kin, command, action, force, params, foot_contacts,
                                      stood_up, info["obs_history"], k_noise)
         obs = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), obs)
-        info.update(
-            rng=rng,
-            command=command,
-            disturbance=force,
-            episode_step=episode_step,
-            last_action=action,
-            last_last_action=info["last_action"],
-            last_joint_vel=kin["qd"],
-            obs_history=history,
-            task_reward=task_reward,
-            cost=cost,
-            truncation=(timeout & ~ended_by_fall).astype(jnp.float32),
-            fell=fell.astype(jnp.float32),
-            stood_up=stood_up,
-            down=down.astype(jnp.float32),
-        )
+        info = legged.step_info(
+            info, rng=rng, command=command, force=force, action=action, joint_vel=kin["qd"],
+            history=history, task_reward=task_reward, cost=cost,
+            truncation=timeout & ~ended_by_fall, fell=fell)
+        info.update(stood_up=stood_up, down=down.astype(jnp.float32))
         return state.replace(
             pipeline_state=data,
             obs=obs,

@@ -39,7 +39,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from envs import disturbance, randomisation, rewards, terrain
+from envs import legged, randomisation, rewards, terrain
+from envs.legged import OBS_SCALES, PROPRIO_SIZE, quat_to_rot
 from envs.terrain import TerrainMapConfig
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
@@ -81,14 +82,7 @@ REWARD_SCALES = {**TASK_REWARD_SCALES, **AUX_REWARD_SCALES}
 # dt scaling, so that C is O(1) per step; see README "Units of C and ||d||").
 R_TASK_MAX = float(sum(TASK_REWARD_SCALES.values()))
 
-# Observation scales (legged_gym's) and per-term uniform noise amplitudes (in scaled units
-# divided by the scale, as legged_gym does: noise * scale).
-OBS_SCALES = {"lin_vel": 2.0, "ang_vel": 0.25, "joint_pos": 1.0, "joint_vel": 0.05}
-COMMAND_SCALE = np.array([2.0, 2.0, 0.25], np.float32)
-NOISE = {"ang_vel": 0.2, "gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
 FORCE_OBS_SCALE = 0.01  # 100 N -> 1.0 in the privileged observation
-
-PROPRIO_SIZE = 3 + 3 + 3 + 12 + 12 + 12  # command, ang vel, gravity, q - q0, qdot, last action
 # The privileged (critic and disturber) observation, in order: (name, size).
 PRIVILEGED_LAYOUT = (
     ("proprio", PROPRIO_SIZE),  # the actor's current frame, without noise
@@ -106,12 +100,7 @@ PRIVILEGED_LAYOUT = (
 
 def privileged_slice(name: str) -> slice:
     """Where a part of PRIVILEGED_LAYOUT sits in obs["privileged_state"]."""
-    start = 0
-    for part, size in PRIVILEGED_LAYOUT:
-        if part == name:
-            return slice(start, start + size)
-        start += size
-    raise KeyError(name)
+    return legged.privileged_slice(PRIVILEGED_LAYOUT, name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,24 +156,10 @@ class AliengoConfig:
             )
         if not 0.0 <= self.terrain_difficulty <= 1.0:
             raise ValueError(f"terrain_difficulty: must be in [0, 1], got {self.terrain_difficulty}")
-        for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
-            lo, hi = getattr(self, name)
-            if lo > hi:
-                raise ValueError(f"{name}: command range min {lo} > max {hi}")
-        if self.fixed_command is not None and len(self.fixed_command) != 3:
-            raise ValueError(f"fixed_command: needs (vx, vy, yaw_rate), got {self.fixed_command}")
-        if self.max_force < 0:
-            raise ValueError(f"max_force: must be >= 0 N, got {self.max_force}")
-        positive = ("command_resample_s", "episode_length_s", "action_scale", "action_clip",
-                    "kp", "sim_dt", "joint_pos_soft_limit", "max_roll", "max_pitch")
-        for name in positive:
+        legged.validate_common(self)
+        for name in ("max_roll", "max_pitch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-        for name in ("obs_noise", "kd", "min_base_height"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
-        if self.history_length < 1 or self.decimation < 1:
-            raise ValueError("history_length and decimation: must be >= 1")
 
     @property
     def dt(self) -> float:
@@ -194,35 +169,7 @@ class AliengoConfig:
 
 def load_model(config: AliengoConfig, heightfield: terrain.HeightField) -> mujoco.MjModel:
     """The scene with the floor's hfield sized and filled from `heightfield` (metres)."""
-    spec = mujoco.MjSpec.from_file(SCENE_XML)
-    elevation, size_z, z_offset, base_depth = terrain.hfield_model_data(heightfield)
-    hfield = spec.hfields[0]
-    hfield.nrow, hfield.ncol = heightfield.nrow, heightfield.ncol
-    hfield.size = [heightfield.half_size_x, heightfield.half_size_y, size_z, base_depth]
-    hfield.userdata = elevation.ravel().tolist()
-    floor = next(g for g in spec.geoms if g.name == "floor")
-    floor.pos = [0.0, 0.0, z_offset]
-    spec.option.timestep = config.sim_dt
-    return spec.compile()
-
-
-def quat_to_rot(quat: jnp.ndarray) -> jnp.ndarray:
-    """(w, x, y, z) unit quaternion -> (3, 3) rotation matrix, body to world."""
-    w, x, y, z = quat
-    return jnp.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def yaw_quat(yaw: jnp.ndarray) -> jnp.ndarray:
-    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-
-
-BOX_CORNER_SIGNS = np.array(
-    [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32
-)  # (8, 3)
+    return legged.load_scene(SCENE_XML, heightfield, config.sim_dt)
 
 
 class AliengoEnv(Env):
@@ -251,17 +198,11 @@ class AliengoEnv(Env):
         self.fall_geom_ids = np.array([geom("trunk")] + [geom(f"{leg}_thigh") for leg in LEGS])
         self.fall_geom_half_sizes = jnp.asarray(m.geom_size[self.fall_geom_ids], jnp.float32)
 
-        joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
-        self.qpos_index = np.array([m.jnt_qposadr[j] for j in joint_ids])
-        self.qvel_index = np.array([m.jnt_dofadr[j] for j in joint_ids])
-        assert list(self.qpos_index) == list(range(7, 19)), "joints must follow the free joint"
-        self.joint_range = np.array([m.jnt_range[j] for j in joint_ids], np.float32)  # (12, 2)
-        self.torque_limits = np.array(m.actuator_ctrlrange[:, 1], np.float32)  # (12,)
+        joints = legged.joint_tables(m, JOINT_NAMES, config.joint_pos_soft_limit)
+        self.joint_range = joints["joint_range"]  # (12, 2) rad
+        self.torque_limits = joints["torque_limits"]  # (12,) N m
+        self.soft_joint_pos_limits = joints["soft_joint_pos_limits"]  # (12, 2) rad
         self.default_joint_pos = jnp.asarray(DEFAULT_JOINT_POS)
-
-        middle = self.joint_range.mean(axis=1)
-        half = 0.5 * (self.joint_range[:, 1] - self.joint_range[:, 0]) * config.joint_pos_soft_limit
-        self.soft_joint_pos_limits = jnp.asarray(np.stack([middle - half, middle + half], 1))
 
         self.heights = jnp.asarray(self.heightfield.heights)
         self.tile_origins = jnp.asarray(self.terrain_map.tile_origins)  # (levels, columns, 3)
@@ -272,7 +213,7 @@ class AliengoEnv(Env):
         self.command_resample_steps = int(round(config.command_resample_s / config.dt))
         self.R_task_max = R_TASK_MAX
         self._data_template = mjx.put_data(m, mujoco.MjData(m))
-        self._noise_scales = self._make_noise_scales()
+        self._noise_scales = legged.noise_scales(config.obs_noise)
 
     # ----------------------------------------------------------------- Brax Env properties
     @property
@@ -299,25 +240,6 @@ class AliengoEnv(Env):
         hf = self.heightfield
         return terrain.ground_height(self.heights, hf.half_size_x, hf.half_size_y, xy)
 
-    def _make_noise_scales(self) -> jnp.ndarray:
-        """Uniform noise amplitude for each entry of the proprioceptive frame."""
-        return jnp.concatenate([
-            jnp.zeros(3),  # commands
-            jnp.full(3, NOISE["ang_vel"] * OBS_SCALES["ang_vel"]),
-            jnp.full(3, NOISE["gravity"]),
-            jnp.full(12, NOISE["joint_pos"] * OBS_SCALES["joint_pos"]),
-            jnp.full(12, NOISE["joint_vel"] * OBS_SCALES["joint_vel"]),
-            jnp.zeros(12),  # last action
-        ]) * self.config.obs_noise
-
-    def _sample_command(self, rng: jax.Array) -> jnp.ndarray:
-        c = self.config
-        if c.fixed_command is not None:
-            return jnp.asarray(c.fixed_command, jnp.float32)
-        lo = jnp.array([c.lin_vel_x[0], c.lin_vel_y[0], c.ang_vel_yaw[0]])
-        hi = jnp.array([c.lin_vel_x[1], c.lin_vel_y[1], c.ang_vel_yaw[1]])
-        return jax.random.uniform(rng, (3,), jnp.float32, lo, hi)
-
     def _kinematics(self, data) -> dict:
         """Base-frame quantities every reward, observation and termination reads."""
         rot = quat_to_rot(data.qpos[3:7])  # body -> world
@@ -333,29 +255,15 @@ class AliengoEnv(Env):
         }
 
     def _foot_contacts(self, data) -> jnp.ndarray:
-        """(4,) 1.0 where a foot touches the ground (within 1 cm), read geometrically."""
-        foot_pos = data.geom_xpos[self.foot_geom_ids]  # (4, 3)
-        clearance = foot_pos[:, 2] - self.ground_height(foot_pos[:, :2]) - self.foot_radius
-        return (clearance < 0.01).astype(jnp.float32)
+        return legged.foot_contacts(data, self.foot_geom_ids, self.foot_radius, self.ground_height)
 
     def _fall_contact(self, data) -> jnp.ndarray:
         """True when a corner of the trunk box or of a thigh box is at or below the ground."""
-        pos = data.geom_xpos[self.fall_geom_ids]  # (5, 3)
-        mat = data.geom_xmat[self.fall_geom_ids]  # (5, 3, 3)
-        offsets = self.fall_geom_half_sizes[:, None, :] * BOX_CORNER_SIGNS[None]  # (5, 8, 3)
-        corners = pos[:, None, :] + jnp.einsum("gij,gkj->gki", mat, offsets)  # (5, 8, 3)
+        corners = legged.box_corners(data, self.fall_geom_ids, self.fall_geom_half_sizes)
         return jnp.any(corners[..., 2] <= self.ground_height(corners[..., :2]))
 
     def _proprio(self, kin: dict, command: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
-        """(PROPRIO_SIZE,) one noise-free frame of what the robot itself can measure."""
-        return jnp.concatenate([
-            command * COMMAND_SCALE,
-            kin["ang_vel"] * OBS_SCALES["ang_vel"],
-            kin["gravity"],
-            (kin["q"] - self.default_joint_pos) * OBS_SCALES["joint_pos"],
-            kin["qd"] * OBS_SCALES["joint_vel"],
-            last_action,
-        ])
+        return legged.proprio_frame(kin, command, last_action, self.default_joint_pos)
 
     def _height_samples(self, data) -> jnp.ndarray:
         """(187,) base height over the ground at the sample grid, less the target height."""
@@ -368,13 +276,11 @@ class AliengoEnv(Env):
     def _privileged(self, proprio, kin, force, params, data) -> jnp.ndarray:
         """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only
         the simulator knows."""
-        max_delay = max(1, self.config.randomisation.delay_substeps[1])
         parts = {
             "proprio": proprio,
             "lin_vel": kin["lin_vel"] * OBS_SCALES["lin_vel"],
             "disturbance": force * FORCE_OBS_SCALE,
-            "physics": jnp.stack([params["friction"], params["restitution"], params["kp_factor"],
-                                  params["kd_factor"], params["delay_substeps"] / max_delay]),
+            "physics": legged.physics_obs(params, self.config.randomisation.delay_substeps[1]),
             "motor_strength": params["motor_strength"] - 1.0,
             "base_height": kin["height"][None],
             "foot_contacts": self._foot_contacts(data),
@@ -385,9 +291,7 @@ class AliengoEnv(Env):
     def _observe(self, kin, command, last_action, force, params, data, history, rng):
         """Returns (obs dict, new history). The history holds noisy frames, newest last."""
         proprio = self._proprio(kin, command, last_action)
-        noise = jax.random.uniform(rng, proprio.shape, minval=-1.0, maxval=1.0)
-        noisy = proprio + noise * self._noise_scales
-        history = jnp.concatenate([history[1:], noisy[None]], axis=0)
+        history = legged.push_history(history, proprio, self._noise_scales, rng)
         obs = {
             "state": history.reshape(-1),
             "privileged_state": self._privileged(proprio, kin, force, params, data),
@@ -407,57 +311,25 @@ class AliengoEnv(Env):
         """A new episode at the centre of tile (level, column), facing a random yaw."""
         c = self.config
         k_params, k_joints, k_yaw, k_cmd, k_noise, rng = jax.random.split(rng, 6)
-        if c.randomise:
-            params = randomisation.sample_params(k_params, c.randomisation, 12)
-            joint_factor = jax.random.uniform(
-                k_joints, (12,), jnp.float32, *c.randomisation.initial_joint_factor)
-        else:
-            params = randomisation.nominal_params(12)
-            joint_factor = jnp.ones(12)
-        lo, hi = self.joint_range[:, 0], self.joint_range[:, 1]
-        q0 = jnp.clip(self.default_joint_pos * joint_factor, lo, hi)
+        params, q0 = legged.initial_pose(k_params, k_joints, c, self.default_joint_pos,
+                                         self.joint_range)
         yaw = jax.random.uniform(k_yaw, (), jnp.float32, -jnp.pi, jnp.pi)
         level = jnp.asarray(level, jnp.int32)
         column = jnp.asarray(column, jnp.int32)
-        spawn_xy = self.tile_origins[level, column, :2]
-
-        # Place the base so that the lowest foot sits 5 mm above the ground under it.
         model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
-        qpos = jnp.concatenate([jnp.array([0.0, 0.0, 0.0]), yaw_quat(yaw), q0])
-        qpos = qpos.at[:2].set(spawn_xy)
-        data = self._data_template.replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
-        data = mjx.kinematics(model, data)
-        foot_pos = data.geom_xpos[self.foot_geom_ids]
-        lift = jnp.max(self.ground_height(foot_pos[:, :2]) - foot_pos[:, 2]) + self.foot_radius
-        data = data.replace(qpos=qpos.at[2].set(lift + 0.005))
-        data = mjx.forward(model, data)
+        data = legged.spawn(model, self._data_template, self.tile_origins[level, column, :2], yaw,
+                            q0, self.foot_geom_ids, self.foot_radius, self.ground_height)
 
-        command = self._sample_command(k_cmd)
+        command = legged.sample_command(k_cmd, c)
         zeros12 = jnp.zeros(12)
-        force = jnp.zeros(3)
         kin = self._kinematics(data)
         # Start the history with copies of the first frame, as if the robot had stood still.
         first = self._proprio(kin, command, zeros12)
         history = jnp.tile(first[None], (c.history_length, 1))
-        obs, history = self._observe(kin, command, zeros12, force, params, data, history, k_noise)
-        info = {
-            "rng": rng,
-            "command": command,
-            "disturbance": force,
-            "randomisation": params,
-            "episode_step": jnp.int32(0),
-            "last_action": zeros12,
-            "last_last_action": zeros12,
-            "last_joint_vel": jnp.zeros(12),
-            "obs_history": history,
-            "task_reward": jnp.float32(0.0),
-            "R_task_max": jnp.float32(self.R_task_max),
-            "cost": jnp.float32(0.0),
-            "truncation": jnp.float32(0.0),
-            "fell": jnp.float32(0.0),
-            "terrain_level": level,
-            "terrain_column": column,
-        }
+        obs, history = self._observe(kin, command, zeros12, jnp.zeros(3), params, data, history,
+                                     k_noise)
+        info = legged.initial_info(rng, command, params, history, self.R_task_max)
+        info.update(terrain_level=level, terrain_column=column)
         metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
         return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
 
@@ -470,23 +342,9 @@ class AliengoEnv(Env):
 
         # --- physics: PD control with delay, external force on the trunk
         model = randomisation.apply_to_model(self.mjx_model, params, self.floor_geom_id)
-        force = disturbance.clip_force_norm(info["disturbance"], c.max_force)  # (3,) N, world
-        data = state.pipeline_state
-        data = data.replace(
-            xfrc_applied=disturbance.apply_body_force(data.xfrc_applied, self.trunk_body_id, force))
-        previous_target = self.default_joint_pos + c.action_scale * info["last_action"]
-        target = self.default_joint_pos + c.action_scale * action
-        kp = c.kp * params["kp_factor"]
-        kd = c.kd * params["kd_factor"]
-
-        def substep(data, k):
-            q_target = jnp.where(k < params["delay_substeps"], previous_target, target)
-            tau = kp * (q_target - data.qpos[7:]) - kd * data.qvel[6:]
-            tau = jnp.clip(params["motor_strength"] * tau, -self.torque_limits, self.torque_limits)
-            return mjx.step(model, data.replace(ctrl=tau)), tau
-
-        data, torques = jax.lax.scan(substep, data, jnp.arange(c.decimation))
-        torque = torques[-1]  # (12,) N m, the last substep's, as legged_gym's rewards use
+        data, force, torque = legged.pd_physics(
+            model, state.pipeline_state, c, params, action, info["last_action"],
+            info["disturbance"], self.default_joint_pos, self.torque_limits, self.trunk_body_id)
 
         # --- rewards (Table 2)
         kin = self._kinematics(data)
@@ -537,25 +395,15 @@ class AliengoEnv(Env):
 
         # --- commands: resampled every command_resample_s
         resample = (episode_step % self.command_resample_steps) == 0
-        command = jnp.where(resample, self._sample_command(k_cmd), command)
+        command = jnp.where(resample, legged.sample_command(k_cmd, c), command)
 
         obs, history = self._observe(
             kin, command, action, force, params, data, info["obs_history"], k_noise)
         obs = jax.tree.map(lambda x: jnp.where(finite, x, 0.0), obs)
-        info.update(
-            rng=rng,
-            command=command,
-            disturbance=force,
-            episode_step=episode_step,
-            last_action=action,
-            last_last_action=info["last_action"],
-            last_joint_vel=kin["qd"],
-            obs_history=history,
-            task_reward=task_reward,
-            cost=cost,
-            truncation=(timeout & ~fell).astype(jnp.float32),
-            fell=fell.astype(jnp.float32),
-        )
+        info = legged.step_info(
+            info, rng=rng, command=command, force=force, action=action, joint_vel=kin["qd"],
+            history=history, task_reward=task_reward, cost=cost, truncation=timeout & ~fell,
+            fell=fell)
         return state.replace(
             pipeline_state=data,
             obs=obs,

@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import A1BipedConfig, A1BipedEnv, disturbance, rewards
+from envs import A1BipedConfig, A1BipedEnv, disturbance, legged, rewards
 from envs.a1_biped import (
     DEFAULT_JOINT_POS,
     E_P_LINKS,
@@ -156,7 +156,7 @@ def test_defaults():
     assert env.R_task_max == R_TASK_MAX == 1.5
     for seed in range(2):
         np.testing.assert_allclose(
-            np.asarray(env._sample_command(jax.random.PRNGKey(seed))), [0.2, 0.0, 0.0], rtol=1e-6)
+            np.asarray(legged.sample_command(jax.random.PRNGKey(seed), env.config)), [0.2, 0.0, 0.0], rtol=1e-6)
 
 
 # ---------------------------------------------------------------------------- pure terms

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import AliengoConfig, AliengoEnv, disturbance
+from envs import AliengoConfig, AliengoEnv, disturbance, legged
 from envs.aliengo import (
     R_TASK_MAX,
     REWARD_SCALES,
@@ -158,7 +158,7 @@ def test_commands_are_resampled_every_ten_seconds(nominal):
 def test_fixed_command_mode_for_evaluation():
     env = AliengoEnv(AliengoConfig(fixed_command=(1.0, 0.0, 0.0)))
     for seed in range(3):
-        command = env._sample_command(jax.random.PRNGKey(seed))
+        command = legged.sample_command(jax.random.PRNGKey(seed), env.config)
         np.testing.assert_array_equal(np.asarray(command), [1.0, 0.0, 0.0])
 
 
