@@ -1,0 +1,829 @@
+"""Deliberate attack: a new disturber trained from scratch against a frozen policy.
+
+Section 5.3 of *Learning H-Infinity Locomotion Control* (Long et al., CoRL 2024): "we freeze the
+parameters of four well-trained policies and use the same disturber training process in our
+method to train a disturber from scratch for each policy", for 500 epochs. This script loads a
+`policy.npz` written by `hinf_ppo_aliengo.py` or `hinf_ppo_a1_biped.py` (the robot is read from
+the file), holds it fixed, and trains a disturber with the training scripts' objective and
+update: the one-step advantage C_t - eta ||d_t|| (Eq. 10), a PPO-clip surrogate, the eta average
+of Algorithm 1. The trained attacker goes to `attacker.npz`, which `evaluate.py` applies as a
+disturbance (`envs/policy.py`: `load_attacker`, `attacker_force`).
+
+    python attack_disturber.py --policy runs/NAME/policy.npz                  # 500 iterations
+    python attack_disturber.py --policy runs/NAME/policy.npz --terrain stairs_up
+    python attack_disturber.py --policy runs/NAME/policy.npz --num-envs 64 --rollout-length 50 \\
+        --iterations 50                                                       # a CPU-sized run
+
+The whole iteration (rollout of the frozen policy against the disturber, epochs x minibatches of
+the disturber's PPO, eta average) is one jitted function; the Python loop only logs and saves.
+README.md ("Attacking a policy") describes the outputs and the choices made here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+from typing import NamedTuple, Optional, Sequence
+
+# ---------------------------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------------------------
+
+DEFAULT_MAX_FORCE = {"aliengo": 100.0, "a1_biped": 50.0}  # N, each task's training bound
+# Section 5.1: "We command the robot to move forward with a velocity of 1.0 m/s."
+ALIENGO_COMMAND = (1.0, 0.0, 0.0)
+DISTURBERS = ("learned", "uniform")
+
+
+@dataclasses.dataclass
+class Args:
+    # --- experiment
+    policy: Optional[str] = None
+    """the frozen policy to attack: a policy.npz written by hinf_ppo_aliengo.py or
+    hinf_ppo_a1_biped.py (required unless --resume)"""
+    exp_name: str = "attack_disturber"
+    """name of this experiment (the first part of the run name)"""
+    seed: int = 1
+    """seed of the attack: disturber network, environments, disturbances"""
+    run_name: Optional[str] = None
+    """folder under runs/ for the outputs; default
+    {exp_name}__{policy's run folder}__{seed}__{time}"""
+    track: bool = False
+    """log to Weights & Biases (needs network and an API key)"""
+    wandb_project_name: str = "hinf-loco"
+    """the wandb project"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team or user)"""
+    log_every: int = 1
+    """print one progress line every this many iterations"""
+    save_every: int = 50
+    """write the checkpoint and attacker.npz every this many iterations (and always at the end
+    and on Ctrl-C / SIGTERM)"""
+    resume: Optional[str] = None
+    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used"""
+
+    # --- environment
+    terrain: str = "flat"
+    """floor, Aliengo only (the biped task is flat): flat | curriculum | one tile type at
+    --terrain-difficulty (slope_up, slope_down, rough_slope_up, rough_slope_down, stairs_up,
+    stairs_down, discrete)"""
+    terrain_difficulty: float = 0.5
+    """difficulty in [0, 1] of a single-tile-type terrain"""
+    command: Optional[tuple[float, float, float]] = None
+    """velocity command (vx m/s, vy m/s, yaw rate rad/s) held for every episode. Default: the
+    paper's evaluation command (1.0, 0.0, 0.0) for the Aliengo; the env's own random commands
+    for the A1 biped"""
+    num_envs: int = 4096
+    """parallel environments"""
+    episode_length_s: float = 20.0
+    """episode time-out, s"""
+
+    # --- the disturber and its PPO update (the training scripts' values)
+    iterations: int = 500
+    """attack iterations, each a rollout plus an update (Section 5.3: "500 epochs")"""
+    rollout_length: int = 100
+    """control steps per environment per iteration"""
+    update_epochs: int = 5
+    """passes over each rollout"""
+    num_minibatches: int = 4
+    """minibatches per pass"""
+    disturber: str = "learned"
+    """learned (the attack) | uniform (no learning: random direction, magnitude uniform in
+    [0, max force] every step; the reference cost of a random disturber of the same budget)"""
+    max_force: Optional[float] = None
+    """force bound, N; default 100 for the Aliengo, 50 for the A1 biped (their training bounds)"""
+    eta: float = 1.0
+    """initial eta, cost per unit of ||d|| (||d|| = force / max force, C before dt scaling)"""
+    fixed_eta: bool = False
+    """hold eta at --eta instead of following Algorithm 1's average of sum C / sum ||d||"""
+    disturber_learning_rate: float = 1e-3
+    """learning rate of the disturber (Adam)"""
+    disturber_init_std: float = 0.2
+    """initial std of the disturber's Gaussian, in units of max force"""
+    disturber_ent_coef: float = 0.0
+    """entropy bonus of the disturber"""
+    clip_coef: float = 0.2
+    """PPO clip range of the disturber's surrogate"""
+    max_grad_norm: float = 1.0
+    """global gradient-norm clip"""
+    hidden: tuple[int, ...] = (512, 256, 128)
+    """hidden layers of the disturber (ELU), as the training scripts' --critic-hidden"""
+    eta_min_force_norm: float = 1e-3
+    """skip the eta update when the mean ||d|| of a rollout is below this (no disturbance)"""
+
+
+class UserError(Exception):
+    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+def validate(args: Args) -> Args:
+    """Turn every bad flag into one readable error before anything is loaded or compiled. The
+    defaults that depend on the robot are filled in by resolve_for_robot."""
+    if args.policy is None and args.resume is None:
+        raise UserError("--policy: required, the policy.npz of the policy to attack")
+    if args.disturber not in DISTURBERS:
+        raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
+                        f"choose one of {', '.join(DISTURBERS)}")
+    if not args.eta > 0:
+        raise UserError(f"--eta: must be > 0, got {args.eta}")
+    if args.max_force is not None and not args.max_force > 0:
+        raise UserError(f"--max-force: must be > 0 N, got {args.max_force}")
+    for name in ("num_envs", "rollout_length", "iterations", "update_epochs", "num_minibatches",
+                 "log_every", "save_every"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if (args.num_envs * args.rollout_length) % args.num_minibatches:
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide the batch of "
+                        f"num_envs x rollout_length = {args.num_envs * args.rollout_length}")
+    for name in ("disturber_learning_rate", "clip_coef", "disturber_init_std", "episode_length_s",
+                 "max_grad_norm"):
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
+    if not args.hidden or min(args.hidden) < 1:
+        raise UserError(f"--hidden: needs one or more positive layer widths, got {args.hidden}")
+    if args.terrain not in terrain.TERRAIN_NAMES:  # (the module is imported below Args)
+        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; "
+                        f"choose one of {', '.join(terrain.TERRAIN_NAMES)}")
+    if not 0.0 <= args.terrain_difficulty <= 1.0:
+        raise UserError(f"--terrain-difficulty: must be in [0, 1], got {args.terrain_difficulty}")
+    return args
+
+
+def resolve_for_robot(args: Args, robot: str) -> Args:
+    """The robot's defaults (max force, command, run name) and the biped's flat-only check."""
+    if robot == "a1_biped" and args.terrain != "flat":
+        raise UserError(f"--terrain: the A1 biped task has flat ground only, got {args.terrain!r}")
+    if args.max_force is None:
+        args.max_force = DEFAULT_MAX_FORCE[robot]
+    if args.command is None and robot == "aliengo":
+        args.command = ALIENGO_COMMAND
+    if args.run_name is None:
+        policy_run = os.path.basename(os.path.dirname(os.path.abspath(args.policy)))
+        args.run_name = f"{args.exp_name}__{policy_run}__{args.seed}__{int(time.time())}"
+    return args
+
+
+# Heavy imports after Args, so that `--help` and bad flags answer at once.
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from flax import linen as nn  # noqa: E402
+from flax import struct  # noqa: E402
+
+from envs import (A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv,  # noqa: E402
+                  disturbance, terrain)
+from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker  # noqa: E402
+
+# ---------------------------------------------------------------------------------------------
+# The frozen policy and the environment
+# ---------------------------------------------------------------------------------------------
+
+
+def read_policy(path: str) -> MLPFile:
+    try:
+        return load_policy(path)
+    except PolicyFileError as error:
+        raise UserError(f"--policy: {error}") from None
+
+
+def make_env(args: Args, robot: str):
+    """The task's env at the attack's command, floor and force bound (observation noise and
+    Table 3 randomisation as in training)."""
+    command = None if args.command is None else tuple(args.command)
+    if robot == "aliengo":
+        return AliengoEnv(AliengoConfig(terrain=args.terrain,
+                                        terrain_difficulty=args.terrain_difficulty,
+                                        fixed_command=command, max_force=args.max_force,
+                                        episode_length_s=args.episode_length_s))
+    return A1BipedEnv(A1BipedConfig(fixed_command=command, max_force=args.max_force,
+                                    episode_length_s=args.episode_length_s))
+
+
+def check_policy_fits(policy: MLPFile, env, path: str):
+    """The file's network must read the env's actor observation and drive its joints."""
+    obs_size = env.observation_size["state"][0]
+    if policy.input_size != obs_size:
+        raise UserError(f"--policy: {path} takes observations of size {policy.input_size}, the "
+                        f"{policy.meta['robot']} env gives {obs_size}")
+    if policy.output_size != env.action_size:
+        raise UserError(f"--policy: {path} outputs {policy.output_size} actions, the "
+                        f"{policy.meta['robot']} env takes {env.action_size}")
+    scale = policy.meta.get("action_scale")
+    if scale is not None and not math.isclose(scale, env.config.action_scale):
+        raise UserError(f"--policy: {path} was trained with action scale {scale}, the env uses "
+                        f"{env.config.action_scale}")
+
+
+def policy_arrays(policy: MLPFile) -> dict:
+    """The frozen policy's arrays, passed to the jitted step as an argument (not baked into the
+    compiled program as constants)."""
+    return {"layers": jax.tree.map(jnp.asarray, policy.layers),
+            "obs_mean": jnp.asarray(policy.obs_mean), "obs_var": jnp.asarray(policy.obs_var)}
+
+
+def policy_action(policy: MLPFile, arrays: dict, obs):
+    """The frozen policy's deterministic action: its Gaussian's mean (no exploration noise)."""
+    return dataclasses.replace(policy, **arrays).mean(obs)
+
+
+def tree_where(mask, on_true, on_false):
+    """Per-environment select between two batched pytrees; mask (num_envs,)."""
+    def select(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+    return jax.tree.map(select, on_true, on_false)
+
+
+class BatchedEnv:
+    """num_envs copies of the env stepped together, each reset when its episode ends.
+
+    As in the training scripts: fresh reset states are drawn once per rollout and swapped in
+    where an episode ends. With the Aliengo's terrain curriculum, each environment gets three,
+    on its terrain column one level down, on the same level and one level up, and the
+    curriculum's verdict on the finished episode picks one. The biped has flat ground only.
+    """
+
+    CURRICULUM_MOVES = (-1, 0, 1)  # the fresh states' levels relative to the current one
+
+    def __init__(self, env, num_envs: int):
+        self.env = env
+        self.num_envs = num_envs
+        self.curriculum = isinstance(env, AliengoEnv) and env.curriculum
+
+    def reset(self, rng):
+        return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
+
+    def fresh_states(self, state, rng):
+        """Reset states to swap in during the coming rollout: (num_envs, ...) without the
+        curriculum, (3, num_envs, ...) with it (CURRICULUM_MOVES)."""
+        if not self.curriculum:
+            return self.reset(rng)
+        level, column = state.info["terrain_level"], state.info["terrain_column"]  # (N,)
+        k_level, k_reset = jax.random.split(rng)
+        moves = jnp.array(self.CURRICULUM_MOVES)[:, None]  # (3, 1)
+        levels = terrain.next_level(level[None], moves, self.env.terrain_map.num_levels,
+                                    k_level)  # (3, N)
+        columns = jnp.broadcast_to(column, levels.shape)
+        keys = jax.random.split(k_reset, levels.shape)  # (3, N) keys
+        return jax.vmap(jax.vmap(self.env.reset_on_tile))(keys, levels, columns)
+
+    def step(self, state, action, force, fresh):
+        """Returns (state to continue from, the finished step's state before any reset).
+
+        force: (num_envs, 3) N, world frame; the env clips its norm to its max_force.
+        """
+        state = state.replace(info={**state.info, "disturbance": force})
+        finished = jax.vmap(self.env.step)(state, action)
+        if self.curriculum:  # where each finished episode sends its robot
+            pick = jax.vmap(self.env.curriculum_move)(finished) + 1  # (num_envs,) into fresh
+            fresh = jax.tree.map(lambda x: x[pick, jnp.arange(self.num_envs)], fresh)
+        continuing = tree_where(finished.done > 0, fresh, finished)
+        return continuing, finished
+
+
+# ---------------------------------------------------------------------------------------------
+# Network: the disturber d (a Gaussian over a 3-D force in units of max force)
+# ---------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.elu(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian with a state-independent log std: the disturber d(s), whose output is a
+    3-D force in units of max force (the training scripts' network)."""
+
+    hidden: Sequence[int]
+    size: int
+    init_std: float
+
+    @nn.compact
+    def __call__(self, obs):
+        mean = MLP(self.hidden, self.size, out_scale=0.01)(obs)
+        log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)),
+                             (self.size,))
+        return mean, log_std
+
+
+def gaussian_log_prob(x, mean, log_std):
+    return jnp.sum(-0.5 * jnp.square((x - mean) / jnp.exp(log_std)) - log_std
+                   - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
+
+
+# Observation normalisation with running statistics (Chan et al.'s parallel update).
+@struct.dataclass
+class RunningStats:
+    mean: jnp.ndarray
+    var: jnp.ndarray
+    count: jnp.ndarray
+
+    @classmethod
+    def create(cls, size):
+        return cls(jnp.zeros(size), jnp.ones(size), jnp.float32(1e-4))
+
+    def update(self, x):
+        """x (..., size): merge a batch into the statistics."""
+        x = x.reshape(-1, x.shape[-1])
+        n = x.shape[0]
+        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + jnp.square(delta) * self.count * n / total
+        return RunningStats(mean, m2 / total, total)
+
+    def normalise(self, x):
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollout: the frozen policy's mean action, the disturber's sampled force
+# ---------------------------------------------------------------------------------------------
+
+
+class Transition(NamedTuple):
+    """One control step of every environment, (num_envs, ...) each."""
+
+    privileged_obs: jnp.ndarray  # (N, P) the disturber's observation, raw
+    cost: jnp.ndarray  # (N,) C_t = R_task_max - R_task_t (before dt scaling)
+    force_norm: jnp.ndarray  # (N,) ||d_t|| = |force| / max_force, in [0, 1]
+    disturber_sample: jnp.ndarray  # (N, 3) the disturber's Gaussian sample (units of max force)
+    disturber_log_prob: jnp.ndarray  # (N,) log d_old(sample|s)
+
+
+@struct.dataclass
+class AttackState:
+    disturber_params: dict
+    disturber_opt_state: optax.OptState
+    privileged_stats: RunningStats
+    eta: jnp.ndarray  # cost per unit ||d||
+    env_state: object  # batched brax State
+    episode_return: jnp.ndarray  # (N,) the frozen policy's running return, for logging
+    episode_length: jnp.ndarray  # (N,)
+    iteration: jnp.ndarray
+    rng: jax.Array
+
+
+def make_optimiser(args: Args):
+    return optax.chain(optax.clip_by_global_norm(args.max_grad_norm),
+                       optax.adam(args.disturber_learning_rate))
+
+
+def disturbance_force(args, disturber_net, disturber_params, privileged_n, rng):
+    """The force for the coming step. Returns (force (N, 3) N, the disturber's sample, its log
+    prob); the last two are zeros for the uniform reference."""
+    if args.disturber == "learned":
+        mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+        sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        log_prob = gaussian_log_prob(sample, mean, log_std)
+        force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
+        return force, sample, log_prob
+    num_envs = privileged_n.shape[0]
+    force = disturbance.uniform_force(rng, args.max_force, (num_envs,))
+    return force, jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
+
+
+def rollout(args, batched_env, policy, policy_params, disturber_net, ts: AttackState):
+    """Runs the frozen policy against d_old for rollout_length steps. Returns (new ts,
+    transitions (T, N), per-step statistics for logging)."""
+    rng, reset_rng = jax.random.split(ts.rng)
+    fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
+
+    def step(carry, _):
+        env_state, episode_return, episode_length, rng = carry
+        rng, k_force = jax.random.split(rng)
+        action = policy_action(policy, policy_params, env_state.obs["state"])
+        privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
+        force, d_sample, d_log_prob = disturbance_force(
+            args, disturber_net, ts.disturber_params, privileged_n, k_force)
+
+        next_state, finished = batched_env.step(env_state, action, force, fresh)
+
+        transition = Transition(
+            privileged_obs=env_state.obs["privileged_state"],
+            cost=finished.info["cost"],
+            force_norm=jnp.linalg.norm(finished.info["disturbance"], axis=-1) / args.max_force,
+            disturber_sample=d_sample,
+            disturber_log_prob=d_log_prob,
+        )
+        episode_return = episode_return + finished.reward
+        episode_length = episode_length + 1
+        stats = {"done": finished.done, "episode_return": episode_return,
+                 "episode_length": episode_length, "fell": finished.info["fell"],
+                 "task_reward": finished.info["task_reward"], "reward": finished.reward}
+        if "stood_up" in finished.info:  # the biped: up on its hind legs
+            stats["stood_up"] = finished.info["stood_up"]
+        episode_return = episode_return * (1.0 - finished.done)
+        episode_length = episode_length * (1.0 - finished.done)
+        return (next_state, episode_return, episode_length, rng), (transition, stats)
+
+    carry = (ts.env_state, ts.episode_return, ts.episode_length, rng)
+    (env_state, episode_return, episode_length, rng), (transitions, stats) = jax.lax.scan(
+        step, carry, None, length=args.rollout_length)
+    ts = ts.replace(env_state=env_state, episode_return=episode_return,
+                    episode_length=episode_length, rng=rng)
+    return ts, transitions, stats
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss: the disturber's PPO-clip surrogate with advantage C - eta ||d||
+# ---------------------------------------------------------------------------------------------
+
+
+def clipped_surrogate(ratio, advantage, clip_coef):
+    """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
+    return jnp.mean(jnp.minimum(ratio * advantage,
+                                jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
+
+
+def disturber_advantage(cost, force_norm, eta):
+    """The disturber's advantage C_t - eta ||d_t|| (Section 4.2), normalised over the rollout."""
+    advantage = cost - eta * force_norm
+    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+
+
+def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, args):
+    """-L_disturber: the PPO-clip surrogate of the disturber with advantage C_t - eta ||d_t||
+    (Eq. 10; the paper models the disturber as a one-step decision problem, Section 4.1)."""
+    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
+    mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
+    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
+    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    loss = -objective - args.disturber_ent_coef * entropy
+    return loss, {"disturber_objective": objective, "disturber_entropy": entropy,
+                  "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Update: epochs x minibatches of the disturber, then the eta average
+# ---------------------------------------------------------------------------------------------
+
+
+def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
+    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    skipped = force_norm_sum < min_mean_force_norm * num_steps
+    ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
+    return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
+
+
+def update(args, disturber_net, optimiser, ts: AttackState, tr: Transition):
+    """PPO on the disturber, then eta; the uniform reference learns nothing."""
+    metrics = {}
+    d_params, d_opt_state = ts.disturber_params, ts.disturber_opt_state
+    rng, epoch_rng = jax.random.split(ts.rng)
+    if args.disturber == "learned":
+        batch = {"privileged_obs": tr.privileged_obs, "disturber_sample": tr.disturber_sample,
+                 "disturber_log_prob": tr.disturber_log_prob,
+                 "disturber_advantage": disturber_advantage(tr.cost, tr.force_norm, ts.eta)}
+        batch_size = args.num_envs * args.rollout_length
+        batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
+        minibatch_size = batch_size // args.num_minibatches
+
+        def minibatch_step(carry, minibatch):
+            d_params, d_opt_state = carry
+            grads, metrics = jax.grad(disturber_loss, has_aux=True)(
+                d_params, minibatch, disturber_net, ts.privileged_stats, args)
+            updates, d_opt_state = optimiser.update(grads, d_opt_state, d_params)
+            return (optax.apply_updates(d_params, updates), d_opt_state), metrics
+
+        def epoch(carry, rng):
+            permutation = jax.random.permutation(rng, batch_size)
+            minibatches = jax.tree.map(
+                lambda x: x[permutation].reshape((args.num_minibatches, minibatch_size)
+                                                 + x.shape[1:]), batch)
+            return jax.lax.scan(minibatch_step, carry, minibatches)
+
+        (d_params, d_opt_state), metrics = jax.lax.scan(
+            epoch, (d_params, d_opt_state), jax.random.split(epoch_rng, args.update_epochs))
+        metrics = jax.tree.map(jnp.mean, metrics)
+
+    # --- Algorithm 1: the eta average (held with --fixed-eta; meaningless for the reference)
+    if args.disturber == "learned" and not args.fixed_eta:
+        eta, skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
+                                  tr.cost.size, args.eta_min_force_norm)
+    else:
+        eta, skipped = ts.eta, jnp.array(True)
+    metrics.update(eta_update_skipped=skipped.astype(jnp.float32))
+
+    ts = ts.replace(disturber_params=d_params, disturber_opt_state=d_opt_state, eta=eta, rng=rng,
+                    privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
+    return ts, metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# Attack step: rollout + update, jitted once
+# ---------------------------------------------------------------------------------------------
+
+
+def make_attack_step(args, batched_env, policy, disturber_net, optimiser):
+    def attack_step(ts: AttackState, policy_params: dict):
+        ts, transitions, stats = rollout(args, batched_env, policy, policy_params, disturber_net,
+                                         ts)
+        eta_used = ts.eta  # the eta of this iteration's advantage
+        ts, metrics = update(args, disturber_net, optimiser, ts, transitions)
+        done = stats["done"]
+        episodes = jnp.sum(done)
+
+        def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
+            return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
+
+        finite = jnp.array(True)
+        for leaf in jax.tree.leaves(ts.disturber_params):
+            finite &= jnp.all(jnp.isfinite(leaf))
+        log_std = ts.disturber_params["params"]["log_std"]
+        metrics.update(
+            cost=jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
+            force_N=jnp.mean(transitions.force_norm) * args.max_force,
+            cost_per_force=jnp.sum(transitions.cost) / jnp.maximum(
+                jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
+            attack_advantage=jnp.mean(transitions.cost - eta_used * transitions.force_norm),
+            eta=ts.eta,
+            disturber_std=jnp.mean(jnp.exp(log_std)),
+            episodes=episodes,
+            episode_return=per_episode(stats["episode_return"]),
+            episode_length_s=per_episode(stats["episode_length"]) * batched_env.env.dt,
+            fall_fraction=per_episode(stats["fell"]),
+            reward=jnp.mean(stats["reward"]),
+            task_reward=jnp.mean(stats["task_reward"]),
+            finite=finite,
+        )
+        if "stood_up" in stats:
+            metrics["stood_up"] = jnp.mean(stats["stood_up"])
+        if batched_env.curriculum:
+            metrics["terrain_level"] = jnp.mean(
+                ts.env_state.info["terrain_level"].astype(jnp.float32))
+        return ts.replace(iteration=ts.iteration + 1), metrics
+
+    return jax.jit(attack_step, donate_argnums=0)
+
+
+def init_attack_state(args, batched_env, disturber_net, optimiser) -> AttackState:
+    privileged_size = batched_env.env.observation_size["privileged_state"][0]
+    rng = jax.random.PRNGKey(args.seed)
+    rng, k_env, k_dist = jax.random.split(rng, 3)
+    disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
+    return AttackState(
+        disturber_params=disturber_params,
+        disturber_opt_state=optimiser.init(disturber_params),
+        privileged_stats=RunningStats.create(privileged_size),
+        eta=jnp.float32(args.eta),
+        env_state=jax.jit(batched_env.reset)(k_env),
+        episode_return=jnp.zeros(args.num_envs),
+        episode_length=jnp.zeros(args.num_envs),
+        iteration=jnp.int32(0),
+        rng=rng,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging and checkpoints
+# ---------------------------------------------------------------------------------------------
+
+
+class Logger:
+    """One line to stdout every log_every iterations, every iteration to
+    runs/{run_name}/metrics.jsonl, and to wandb with --track."""
+
+    def __init__(self, args: Args, run_dir: str):
+        self.args = args
+        self.file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+        self.wandb = None
+        if args.track:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    name=args.run_name, config=dataclasses.asdict(args),
+                                    dir=run_dir, resume="allow")
+
+    def log(self, iteration: int, metrics: dict):
+        record = {"iteration": iteration, **metrics}
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.wandb is not None:
+            self.wandb.log(metrics, step=iteration)
+        if iteration % self.args.log_every == 0 or iteration == self.args.iterations:
+            ret, length = metrics["episode_return"], metrics["episode_length_s"]
+            print(f"it {iteration:4d} | steps {metrics['env_steps']:>10,d} | "
+                  f"{metrics['steps_per_s']:7,.0f} sps | cost {metrics['cost']:.3f} | |d| "
+                  f"{metrics['force_N']:5.1f} N | eta {metrics['eta']:.3f} | policy return "
+                  f"{'   -  ' if ret is None else f'{ret:6.2f}'} | len "
+                  f"{'  -  ' if length is None else f'{length:5.1f}'} s | task "
+                  f"{metrics['task_reward']:.3f}"
+                  + (f" | up {metrics['stood_up']:.2f}" if "stood_up" in metrics else "")
+                  + (f" | level {metrics['terrain_level']:.2f}" if "terrain_level" in metrics
+                     else ""), flush=True)
+
+    def close(self):
+        self.file.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def flatten_with_names(tree) -> dict:
+    return {jax.tree_util.keystr(path): np.asarray(leaf)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def write_npz(path: str, arrays: dict):
+    """Plain arrays in one .npz (no pickle), written to a temporary file and then renamed, so
+    that a run killed while saving keeps its previous file."""
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def read_npz(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise UserError(f"--resume: no checkpoint at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception:  # a truncated or foreign file
+        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+
+
+def save_checkpoint(path: str, ts: AttackState, args: Args):
+    """Everything needed to resume, with the run's arguments as a JSON string."""
+    arrays = flatten_with_names(jax.device_get(ts))
+    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
+    write_npz(path, arrays)
+
+
+def save_attacker_file(path: str, ts: AttackState, args: Args, robot: str):
+    """attacker.npz for evaluate.py: the disturber and the normaliser it acts with."""
+    meta = {"script": os.path.basename(__file__), "robot": robot, "max_force": args.max_force,
+            "policy": args.policy, "eta": float(ts.eta), "iteration": int(ts.iteration),
+            "hidden": list(args.hidden), "activation": "elu", "output": "force / max_force, "
+            "norm clipped to 1, world frame", "terrain": args.terrain,
+            "command": None if args.command is None else list(args.command),
+            "fixed_eta": args.fixed_eta, "disturber": args.disturber}
+    save_attacker(path, ts.disturber_params, ts.privileged_stats.mean, ts.privileged_stats.var,
+                  meta)
+
+
+def load_checkpoint(path: str, template: AttackState) -> AttackState:
+    """Fill the template's leaves from a checkpoint, checking every name and shape."""
+    stored = read_npz(path)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for key_path, leaf in paths:
+        name = jax.tree_util.keystr(key_path)
+        if name not in stored or stored[name].shape != np.shape(leaf):
+            raise UserError(f"--resume: {path} does not match this run's configuration "
+                            f"(entry {name!r} missing or of another shape)")
+        leaves.append(jnp.asarray(stored[name], dtype=jnp.asarray(leaf).dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def read_checkpoint_args(path: str) -> Args:
+    stored = read_npz(path)
+    try:
+        args = json.loads(str(stored["__args__"]))
+        args["hidden"] = tuple(args["hidden"])
+        if args["command"] is not None:
+            args["command"] = tuple(args["command"])
+        return Args(**args)
+    except Exception:
+        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------------------------
+
+
+def to_python(metrics: dict) -> dict:
+    out = {}
+    for key, value in metrics.items():
+        value = float(value)
+        out[key] = value if math.isfinite(value) else None
+    return out
+
+
+def main(args: Args) -> dict:
+    """Trains the attacker; returns the last iteration's metrics. Raises UserError for bad
+    input."""
+    if args.resume:
+        resume_path, iterations = args.resume, args.iterations
+        args = read_checkpoint_args(resume_path)
+        args.resume, args.iterations = resume_path, iterations  # a resumed run may run longer
+    args = validate(args)
+    policy = read_policy(args.policy)
+    robot = policy.meta["robot"]
+    args = resolve_for_robot(args, robot)
+    env = make_env(args, robot)
+    check_policy_fits(policy, env, args.policy)
+
+    run_dir = os.path.join("runs", args.run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(dataclasses.asdict(args), f, indent=2)
+
+    batched_env = BatchedEnv(env, args.num_envs)
+    disturber_net = GaussianPolicy(args.hidden, 3, args.disturber_init_std)
+    optimiser = make_optimiser(args)
+    ts = init_attack_state(args, batched_env, disturber_net, optimiser)
+    if args.resume:
+        ts = load_checkpoint(args.resume, ts)
+        print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
+    attack_step = make_attack_step(args, batched_env, policy, disturber_net, optimiser)
+    frozen = policy_arrays(policy)
+
+    checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
+    attacker_path = os.path.join(run_dir, "attacker.npz")
+    stop = {"signal": None}
+
+    def save(ts):
+        save_checkpoint(checkpoint_path, ts, args)
+        save_attacker_file(attacker_path, ts, args, robot)
+
+    def request_stop(signum, _frame):
+        # finish the running iteration, then save; a second Ctrl-C aborts at once
+        stop["signal"] = signum
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print(f"signal {signum}: saving after this iteration", flush=True)
+
+    previous_handlers = {sig: signal.signal(sig, request_stop)
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+    logger = Logger(args, run_dir)
+    print(f"run {args.run_name}: attacking {args.policy} ({robot}), disturber={args.disturber} "
+          f"max_force={args.max_force:g} N eta={args.eta:g}{' (fixed)' if args.fixed_eta else ''} "
+          f"command={args.command} terrain={args.terrain if robot == 'aliengo' else 'flat'} "
+          f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
+    steps_per_iteration = args.num_envs * args.rollout_length
+    metrics = {}
+    start_iteration = int(ts.iteration)
+    try:
+        while int(ts.iteration) < args.iterations and stop["signal"] is None:
+            started = time.time()
+            ts, device_metrics = attack_step(ts, frozen)
+            metrics = to_python(jax.device_get(device_metrics))
+            iteration = int(ts.iteration)
+            if not metrics.pop("finite"):
+                raise FloatingPointError(
+                    f"NaN or inf in the disturber's parameters at iteration {iteration}; "
+                    f"stopping. The last good checkpoint is {checkpoint_path} (if one was "
+                    f"written).")
+            elapsed = time.time() - started
+            metrics.update(env_steps=iteration * steps_per_iteration,
+                           steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
+            if iteration == start_iteration + 1:
+                print(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
+            logger.log(iteration, metrics)
+            if iteration % args.save_every == 0 or iteration == args.iterations:
+                save(ts)
+    finally:
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
+        logger.close()
+    if stop["signal"] is not None:
+        save(ts)
+        print(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
+              f"checkpoint saved to {checkpoint_path}, attacker {attacker_path}", flush=True)
+    else:
+        print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
+              f"attacker {attacker_path}", flush=True)
+    if metrics:
+        print(f"last iteration: cost {metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, "
+              f"eta {metrics['eta']:.3f}, task reward {metrics['task_reward']:.3f}", flush=True)
+    return metrics
+
+
+def cli() -> int:
+    import tyro
+
+    args = tyro.cli(Args)
+    try:
+        main(args)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except FloatingPointError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
