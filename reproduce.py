@@ -106,27 +106,24 @@ def plan(args: Args) -> tuple[list, dict]:
     b = BUDGETS[args.budget]
     py = sys.executable
     steps, where = [], {"aliengo": {}, "attackers": {}, "biped": {}, "eval": {}}
-    envs, rollout, iterations = b["train"]
-    for variant in ALIENGO_VARIANTS:
-        name = run_name(args.budget, "aliengo", variant)
+
+    def train(script: str, robot: str, variant: str, sizes: tuple) -> str:
+        envs, rollout, iterations = sizes
+        name = run_name(args.budget, robot, variant)
         policy = os.path.join("runs", name, "policy.npz")
-        where["aliengo"][variant] = policy
-        steps.append(Step(f"train aliengo {variant}", [
-            py, "hinf_ppo_aliengo.py", "--variant", variant, "--num-envs", str(envs),
+        steps.append(Step(f"train {robot} {variant}", [
+            py, script, "--variant", variant, "--num-envs", str(envs),
             "--rollout-length", str(rollout), "--iterations", str(iterations),
             "--seed", str(args.seed), "--run-name", name, "--save-every", str(iterations)],
             policy, iterations))
+        return policy
+
+    for variant in ALIENGO_VARIANTS:
+        where["aliengo"][variant] = train("hinf_ppo_aliengo.py", "aliengo", variant, b["train"])
     if not args.skip_biped:
-        envs, rollout, iterations = b["biped_train"]
         for variant in BIPED_VARIANTS:
-            name = run_name(args.budget, "a1_biped", variant)
-            policy = os.path.join("runs", name, "policy.npz")
-            where["biped"][variant] = policy
-            steps.append(Step(f"train a1_biped {variant}", [
-                py, "hinf_ppo_a1_biped.py", "--variant", variant, "--num-envs", str(envs),
-                "--rollout-length", str(rollout), "--iterations", str(iterations),
-                "--seed", str(args.seed), "--run-name", name, "--save-every", str(iterations)],
-                policy, iterations))
+            where["biped"][variant] = train("hinf_ppo_a1_biped.py", "a1_biped", variant,
+                                            b["biped_train"])
     have_attack = os.path.isfile(os.path.join(REPO, "attack_disturber.py"))
     where["attack_available"] = have_attack
     if have_attack:
