@@ -61,14 +61,13 @@ def proprio_frame(data: mujoco.MjData, command, last_action, default_joint_pos) 
                       np.float64)
 
 
-def fell(model, data, floor: int, ground_height) -> bool:
-    """The training env's fall, from MjData: a trunk/hip/thigh geom touching the floor, |roll|
-    > 0.8, |pitch| > 1.0 or the base below 0.15 m over the ground."""
-    feet = {model.geom(f"{leg}_foot").id for leg in aliengo.LEGS}
-    calves = {model.geom(f"{leg}_calf").id for leg in aliengo.LEGS}
+def fell(data, floor: int, allowed: set, ground_height) -> bool:
+    """The training env's fall, from MjData: a robot geom other than the `allowed` ones (feet,
+    calves) touching the floor, |roll| > 0.8, |pitch| > 1.0 or the base below 0.15 m over the
+    ground."""
     for contact in data.contact[:data.ncon]:
         other = contact.geom2 if contact.geom1 == floor else contact.geom1
-        if floor in (contact.geom1, contact.geom2) and other not in feet | calves:
+        if floor in (contact.geom1, contact.geom2) and other not in allowed:
             return True
     rot = data.xmat[1].reshape(3, 3)
     roll, pitch = np.arctan2(rot[2, 1], rot[2, 2]), np.arcsin(np.clip(-rot[2, 0], -1, 1))
@@ -118,6 +117,7 @@ def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
     rngs = jax.random.split(jax.random.PRNGKey(seed), 1)
     trunk = model.body("trunk").id
     floor = model.geom("floor").id
+    allowed = {model.geom(f"{leg}_{part}").id for leg in aliengo.LEGS for part in ("foot", "calf")}
 
     viewer = None if open_viewer is None else open_viewer(model, data)
     last_action = np.zeros(12)
@@ -141,7 +141,7 @@ def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
         records["vx"].append(float((rot.T @ data.qvel[:3])[0]))
         records["force"].append(force)
         records["qpos"].append(data.qpos.copy())
-        if fell(model, data, floor, ground_height):
+        if fell(data, floor, allowed, ground_height):
             fall_step = step
             break
         last_action = action

@@ -51,7 +51,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from envs import legged, randomisation, rewards, terrain
-from envs.legged import BOX_CORNER_SIGNS, OBS_SCALES, PROPRIO_SIZE, quat_to_rot
+from envs.legged import OBS_SCALES, PROPRIO_SIZE, quat_to_rot
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 SCENE_XML = os.path.join(ASSETS, "scene_a1.xml")
@@ -326,9 +326,8 @@ class A1BipedEnv(Env):
         """(len(P_LINKS),) 1.0 where a link of P_LINKS is at or below the ground: the trunk box
         by its 8 corners, each capsule by its two end spheres (on flat ground a capsule's
         lowest point is an end's). Geometric, so it costs nothing in the solver."""
-        pos = data.geom_xpos[self.trunk_geom_id]  # (3,)
-        mat = data.geom_xmat[self.trunk_geom_id]  # (3, 3)
-        corners = pos + (BOX_CORNER_SIGNS * self.trunk_half_size) @ mat.T  # (8, 3)
+        corners = legged.box_corners(data, np.array([self.trunk_geom_id]),
+                                     self.trunk_half_size[None])[0]  # (8, 3)
         trunk = jnp.any(corners[:, 2] <= self.ground_height(corners[:, :2]))
 
         centre = data.geom_xpos[self.capsule_geom_ids]  # (8, 3)

@@ -265,10 +265,10 @@ class AliengoEnv(Env):
     def _proprio(self, kin: dict, command: jnp.ndarray, last_action: jnp.ndarray) -> jnp.ndarray:
         return legged.proprio_frame(kin, command, last_action, self.default_joint_pos)
 
-    def _height_samples(self, data) -> jnp.ndarray:
-        """(187,) base height over the ground at the sample grid, less the target height."""
+    def _height_samples(self, data, rot) -> jnp.ndarray:
+        """(187,) base height over the ground at the sample grid, less the target height;
+        rot (3, 3) is the base's rotation (kinematics already has it)."""
         base = data.qpos[:3]
-        rot = quat_to_rot(data.qpos[3:7])
         yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
         ground = self.ground_height(terrain.height_sample_points(base[:2], yaw))
         return jnp.clip(base[2] - ground - self.config.base_height_target, -1.0, 1.0)
@@ -284,7 +284,7 @@ class AliengoEnv(Env):
             "motor_strength": params["motor_strength"] - 1.0,
             "base_height": kin["height"][None],
             "foot_contacts": self._foot_contacts(data),
-            "height_samples": self._height_samples(data),
+            "height_samples": self._height_samples(data, kin["rot"]),
         }
         return jnp.concatenate([parts[name] for name, _ in PRIVILEGED_LAYOUT])
 
