@@ -74,6 +74,16 @@ class Args:
     episode_length_s: float = 20.0
     """episode time-out, s"""
 
+    # --- devices (data parallel: the environments split over devices, parameters replicated)
+    num_devices: int = 0
+    """devices to split the environments over; 0 = all (every GPU of every process)"""
+    coordinator_address: Optional[str] = None
+    """multi-host: host:port of process 0, for jax.distributed (or $JAX_COORDINATOR_ADDRESS)"""
+    num_processes: Optional[int] = None
+    """multi-host: number of processes (one per host; or $JAX_NUM_PROCESSES)"""
+    process_id: Optional[int] = None
+    """multi-host: this process's index, 0 on the coordinator (or $JAX_PROCESS_ID)"""
+
     # --- PPO (the lab's locomotion defaults)
     rollout_length: int = 100
     """control steps per environment per iteration (the paper: 100)"""
@@ -163,12 +173,11 @@ def validate(args: Args) -> Args:
                  "log_every", "save_every"):
         if getattr(args, name) < 1:
             raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
-    if (args.num_envs * args.rollout_length) % args.num_minibatches:
-        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide the batch of "
-                        f"num_envs x rollout_length = {args.num_envs * args.rollout_length}")
-    if args.num_envs % args.num_minibatches:
-        raise UserError(f"--num-envs: {args.num_envs} is not divisible by --num-minibatches "
-                        f"{args.num_minibatches}")
+    if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
+                        f"--rollout-length {args.rollout_length}")
+    if args.num_devices < 0:
+        raise UserError(f"--num-devices: must be >= 0 (0 = all), got {args.num_devices}")
     for name in ("learning_rate", "disturber_learning_rate", "clip_coef", "init_action_std",
                  "disturber_init_std", "episode_length_s"):
         if not getattr(args, name) > 0:
@@ -191,6 +200,8 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import linen as nn  # noqa: E402
 from flax import struct  # noqa: E402
+from jax.experimental import multihost_utils  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from envs import AliengoConfig, AliengoEnv, disturbance, terrain  # noqa: E402
 
@@ -640,13 +651,11 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
         batch.update(disturber_sample=tr.disturber_sample,
                      disturber_log_prob=tr.disturber_log_prob,
                      disturber_advantage=disturber_advantage(tr.cost, tr.force_norm, ts.eta))
-    batch_size = args.num_envs * args.rollout_length
-    batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
     # the actor's log std is state-independent: pi_old's is the parameter before the update
     batch["action_log_std"] = jnp.broadcast_to(
         ts.params["actor"]["params"]["log_std"], batch["action"].shape)
     stats = (ts.obs_stats, ts.privileged_stats)
-    minibatch_size = batch_size // args.num_minibatches
+    steps_per_minibatch = args.rollout_length // args.num_minibatches
 
     def minibatch_step(carry, minibatch):
         params, opt_state, d_params, d_opt_state, learning_rate = carry
@@ -665,10 +674,17 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
-        permutation = jax.random.permutation(rng, batch_size)
+        # Each env's T steps in a random order of its own, cut into M slices of T / M steps; a
+        # minibatch holds one slice of every env (T / M x N transitions). Shuffling along time
+        # only keeps the env axis in place, so with the envs split over devices every device
+        # shuffles its own envs, without communication and as on one device.
+        time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
+            jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
+        env_index = jnp.arange(args.num_envs)  # (N,)
         minibatches = jax.tree.map(
-            lambda x: x[permutation].reshape((args.num_minibatches, minibatch_size) + x.shape[1:]),
-            batch)
+            lambda x: x[time_order, env_index].reshape(
+                (args.num_minibatches, steps_per_minibatch) + x.shape[1:]),
+            batch)  # leaves (M, T / M, N, ...)
         return jax.lax.scan(minibatch_step, carry, minibatches)
 
     rng, epoch_rng = jax.random.split(ts.rng)
@@ -695,11 +711,71 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
 
 
 # ---------------------------------------------------------------------------------------------
+# Devices: data parallel. The train step is written for the whole batch of environments; the
+# env axis is split over a mesh of devices and XLA partitions the program (every mean over the
+# batch - gradients, normalisers, advantages, eta, lambda - becomes an all-reduce). Parameters
+# are replicated, so every device holds the same values after every update.
+# ---------------------------------------------------------------------------------------------
+
+
+def connect_processes(args: Args):
+    """Multi-host: join the other processes (one per host) before any other JAX call."""
+    address = args.coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address is None:
+        return
+    num_processes = args.num_processes or int(os.environ.get("JAX_NUM_PROCESSES", "0"))
+    process_id = args.process_id if args.process_id is not None else int(
+        os.environ.get("JAX_PROCESS_ID", "-1"))
+    if num_processes < 1 or not 0 <= process_id < num_processes:
+        raise UserError("--coordinator-address needs --num-processes >= 1 and --process-id in "
+                        f"[0, num_processes), got {num_processes} and {process_id}")
+    jax.distributed.initialize(coordinator_address=address, num_processes=num_processes,
+                               process_id=process_id)
+
+
+def make_mesh(args: Args) -> Mesh:
+    """The first --num-devices devices (all by default) as one "envs" axis."""
+    devices = jax.devices()  # every process's devices, in the same order on all of them
+    count = args.num_devices or len(devices)
+    if count > len(devices):
+        raise UserError(f"--num-devices: {count} requested, {len(devices)} available")
+    if args.num_envs % count:
+        raise UserError(f"--num-envs: {args.num_envs} does not split over {count} devices")
+    return Mesh(np.array(devices[:count]), ("envs",))
+
+
+def train_state_sharding(ts_shapes, mesh: Mesh):
+    """Per-env arrays (env_state, the episode sums) split on their first axis; all the rest
+    (networks, optimisers, normalisers, eta, lambda, rng) replicated."""
+    split = NamedSharding(mesh, PartitionSpec("envs"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    sharding = jax.tree.map(lambda _: replicated, ts_shapes)
+    per_env = ("env_state", "episode_return", "episode_length")
+    return sharding.replace(**{name: jax.tree.map(lambda _: split, getattr(ts_shapes, name))
+                               for name in per_env})
+
+
+def to_devices(tree, sharding):
+    """Host arrays -> arrays laid out by sharding (each process builds only its own shards)."""
+    def put(x, s):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, s, lambda index: x[index])
+    return jax.tree.map(put, tree, sharding)
+
+
+def to_host(tree):
+    """Arrays -> numpy, whole (with several processes, gathered from all of them)."""
+    if jax.process_count() > 1:
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+# ---------------------------------------------------------------------------------------------
 # Train step: rollout + advantages + update, jitted once
 # ---------------------------------------------------------------------------------------------
 
 
-def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser):
+def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser, sharding):
     def train_step(ts: TrainState):
         ts, transitions, ended = rollout(args, batched_env, networks, ts)
         ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
@@ -732,7 +808,8 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
                         for name, value in reward_terms.items()})
         return ts.replace(iteration=ts.iteration + 1), metrics
 
-    return jax.jit(train_step, donate_argnums=0)
+    replicated = NamedSharding(jax.tree.leaves(sharding)[0].mesh, PartitionSpec())
+    return jax.jit(train_step, out_shardings=(sharding, replicated), donate_argnums=0)
 
 
 def make_training(args: Args):
@@ -748,34 +825,39 @@ def make_training(args: Args):
     return env, batched_env, networks, optimiser, disturber_optimiser
 
 
-def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser) -> TrainState:
-    actor, critic, cost_critic, disturber_net = networks
-    sizes = batched_env.env.observation_size
-    obs_size, privileged_size = sizes["state"][0], sizes["privileged_state"][0]
-    rng = jax.random.PRNGKey(args.seed)
-    rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
-    params = {
-        "actor": actor.init(k_actor, jnp.zeros((1, obs_size))),
-        "critic": critic.init(k_critic, jnp.zeros((1, privileged_size))),
-        "cost_critic": cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
-    }
-    disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
-    return TrainState(
-        params=params,
-        opt_state=optimiser.init(params),
-        disturber_params=disturber_params,
-        disturber_opt_state=disturber_optimiser.init(disturber_params),
-        obs_stats=RunningStats.create(obs_size),
-        privileged_stats=RunningStats.create(privileged_size),
-        eta=jnp.float32(args.eta),
-        lam=jnp.float32(args.lambda_init),
-        learning_rate=jnp.float32(args.learning_rate),
-        env_state=jax.jit(batched_env.reset)(k_env),
-        episode_return=jnp.zeros(args.num_envs),
-        episode_length=jnp.zeros(args.num_envs),
-        iteration=jnp.int32(0),
-        rng=rng,
-    )
+def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser, mesh):
+    """The initial state, laid out over the mesh, and that layout (train_state_sharding)."""
+    def init() -> TrainState:
+        actor, critic, cost_critic, disturber_net = networks
+        sizes = batched_env.env.observation_size
+        obs_size, privileged_size = sizes["state"][0], sizes["privileged_state"][0]
+        rng = jax.random.PRNGKey(args.seed)
+        rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
+        params = {
+            "actor": actor.init(k_actor, jnp.zeros((1, obs_size))),
+            "critic": critic.init(k_critic, jnp.zeros((1, privileged_size))),
+            "cost_critic": cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
+        }
+        disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
+        return TrainState(
+            params=params,
+            opt_state=optimiser.init(params),
+            disturber_params=disturber_params,
+            disturber_opt_state=disturber_optimiser.init(disturber_params),
+            obs_stats=RunningStats.create(obs_size),
+            privileged_stats=RunningStats.create(privileged_size),
+            eta=jnp.float32(args.eta),
+            lam=jnp.float32(args.lambda_init),
+            learning_rate=jnp.float32(args.learning_rate),
+            env_state=batched_env.reset(k_env),
+            episode_return=jnp.zeros(args.num_envs),
+            episode_length=jnp.zeros(args.num_envs),
+            iteration=jnp.int32(0),
+            rng=rng,
+        )
+
+    sharding = train_state_sharding(jax.eval_shape(init), mesh)
+    return jax.jit(init, out_shardings=sharding)(), sharding
 
 
 # ---------------------------------------------------------------------------------------------
@@ -787,11 +869,12 @@ class Logger:
     """One line to stdout every log_every iterations, every iteration to
     runs/{run_name}/metrics.jsonl, and to wandb with --track."""
 
-    def __init__(self, args: Args, run_dir: str):
+    def __init__(self, args: Args, run_dir: str, write: bool = True):
         self.args = args
-        self.file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+        self.file = open(os.path.join(run_dir, "metrics.jsonl") if write else os.devnull, "a")
+        self.write = write
         self.wandb = None
-        if args.track:
+        if args.track and write:
             import wandb
 
             self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
@@ -804,7 +887,8 @@ class Logger:
         self.file.flush()
         if self.wandb is not None:
             self.wandb.log(metrics, step=iteration)
-        if iteration % self.args.log_every == 0 or iteration == self.args.iterations:
+        if self.write and (iteration % self.args.log_every == 0
+                           or iteration == self.args.iterations):
             ret = metrics["episode_return"]
             print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
                   f"{metrics['steps_per_s']:7,.0f} sps | return "
@@ -845,17 +929,19 @@ def read_npz(path: str) -> dict:
 
 def save_checkpoint(path: str, ts: TrainState, args: Args):
     """Everything needed to resume, with the run's arguments as a JSON string."""
-    arrays = flatten_with_names(jax.device_get(ts))
+    arrays = flatten_with_names(to_host(ts))
     arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
-    write_npz(path, arrays)
+    if jax.process_index() == 0:
+        write_npz(path, arrays)
 
 
 def save_policy(path: str, ts: TrainState, args: Args, env: AliengoEnv):
     """Policy-only file for evaluation and export: actor weights, the actor observation's
     normaliser, and what a user needs to run it (JSON in "__meta__")."""
-    arrays = {f"actor{k}": v for k, v in flatten_with_names(jax.device_get(ts.params["actor"])).items()}
-    arrays["obs_mean"] = np.asarray(ts.obs_stats.mean)
-    arrays["obs_var"] = np.asarray(ts.obs_stats.var)
+    actor_params, obs_stats = to_host((ts.params["actor"], ts.obs_stats))
+    arrays = {f"actor{k}": v for k, v in flatten_with_names(actor_params).items()}
+    arrays["obs_mean"] = np.asarray(obs_stats.mean)
+    arrays["obs_var"] = np.asarray(obs_stats.var)
     meta = {
         "script": os.path.basename(__file__), "robot": "aliengo", "iteration": int(ts.iteration),
         "actor_hidden": list(args.actor_hidden), "activation": "elu",
@@ -865,11 +951,12 @@ def save_policy(path: str, ts: TrainState, args: Args, env: AliengoEnv):
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
     }
     arrays["__meta__"] = np.array(json.dumps(meta))
-    write_npz(path, arrays)
+    if jax.process_index() == 0:
+        write_npz(path, arrays)
 
 
 def load_checkpoint(path: str, template: TrainState) -> TrainState:
-    """Fill the template's leaves from a checkpoint, checking every name and shape."""
+    """The template's leaves from a checkpoint as numpy arrays, every name and shape checked."""
     stored = read_npz(path)
     paths, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
@@ -878,7 +965,7 @@ def load_checkpoint(path: str, template: TrainState) -> TrainState:
         if name not in stored or stored[name].shape != np.shape(leaf):
             raise UserError(f"--resume: {path} does not match this run's configuration "
                             f"(entry {name!r} missing or of another shape)")
-        leaves.append(jnp.asarray(stored[name], dtype=jnp.asarray(leaf).dtype))
+        leaves.append(np.asarray(stored[name], dtype=leaf.dtype))
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
@@ -908,22 +995,30 @@ def to_python(metrics: dict) -> dict:
 
 def main(args: Args) -> dict:
     """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
-    if args.resume:
-        resume_path, iterations = args.resume, args.iterations
-        args = read_checkpoint_args(resume_path)
-        args.resume, args.iterations = resume_path, iterations  # a resumed run may run longer
+    if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
+        this_run = {name: getattr(args, name) for name in (
+            "resume", "iterations", "num_devices", "coordinator_address", "num_processes",
+            "process_id")}
+        args = dataclasses.replace(read_checkpoint_args(args.resume), **this_run)
     args = validate(args)
+    connect_processes(args)
+    mesh = make_mesh(args)
+    main_process = jax.process_index() == 0  # the one that prints and writes files
+    report = print if main_process else (lambda *_, **__: None)
     run_dir = os.path.join("runs", args.run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "args.json"), "w") as f:
-        json.dump(dataclasses.asdict(args), f, indent=2)
+    if main_process:
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, "args.json"), "w") as f:
+            json.dump(dataclasses.asdict(args), f, indent=2)
 
     env, batched_env, networks, optimiser, disturber_optimiser = make_training(args)
-    ts = init_train_state(args, batched_env, networks, optimiser, disturber_optimiser)
+    ts, sharding = init_train_state(args, batched_env, networks, optimiser,
+                                    disturber_optimiser, mesh)
     if args.resume:
-        ts = load_checkpoint(args.resume, ts)
-        print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
-    train_step = make_train_step(args, batched_env, networks, optimiser, disturber_optimiser)
+        ts = to_devices(load_checkpoint(args.resume, ts), sharding)
+        report(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
+    train_step = make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
+                                 sharding)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
     policy_path = os.path.join(run_dir, "policy.npz")
@@ -937,18 +1032,26 @@ def main(args: Args) -> dict:
         # finish the running iteration, then save; a second Ctrl-C aborts at once
         stop["signal"] = signum
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        print(f"signal {signum}: saving after this iteration", flush=True)
+        report(f"signal {signum}: saving after this iteration", flush=True)
+
+    def stop_requested():  # a signal to any process stops all of them after the same iteration
+        requested = stop["signal"] is not None
+        if jax.process_count() > 1:
+            requested = bool(np.any(multihost_utils.process_allgather(np.array(requested))))
+        return requested
 
     previous_handlers = {sig: signal.signal(sig, request_stop)
                          for sig in (signal.SIGTERM, signal.SIGINT)}
-    logger = Logger(args, run_dir)
-    print(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
-          f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
+    logger = Logger(args, run_dir, write=main_process)
+    report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
+           f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
+           f"processes={jax.process_count()} -> {run_dir}", flush=True)
     steps_per_iteration = args.num_envs * args.rollout_length
     metrics = {}
     start_iteration = int(ts.iteration)
+    stopped = False
     try:
-        while int(ts.iteration) < args.iterations and stop["signal"] is None:
+        while int(ts.iteration) < args.iterations and not (stopped := stop_requested()):
             started = time.time()
             ts, device_metrics = train_step(ts)
             metrics = to_python(jax.device_get(device_metrics))
@@ -961,7 +1064,7 @@ def main(args: Args) -> dict:
             metrics.update(env_steps=iteration * steps_per_iteration,
                            steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
             if iteration == start_iteration + 1:
-                print(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
+                report(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
             logger.log(iteration, metrics)
             if iteration % args.save_every == 0 or iteration == args.iterations:
                 save(ts)
@@ -969,17 +1072,17 @@ def main(args: Args) -> dict:
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
         logger.close()
-    if stop["signal"] is not None:
+    if stopped:
         save(ts)
-        print(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
-              f"checkpoint saved to {checkpoint_path}", flush=True)
+        report(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
+               f"checkpoint saved to {checkpoint_path}", flush=True)
     else:
-        print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
-              f"policy {policy_path}", flush=True)
+        report(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
+               f"policy {policy_path}", flush=True)
     if metrics:
-        print(f"last iteration: task reward {metrics['task_reward']:.3f}, cost "
-              f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
-              f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}", flush=True)
+        report(f"last iteration: task reward {metrics['task_reward']:.3f}, cost "
+               f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
+               f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}", flush=True)
     return metrics
 
 

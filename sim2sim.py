@@ -1,16 +1,25 @@
-"""Sim-to-sim: run an exported Aliengo policy in native MuJoCo with full contacts.
+"""Sim-to-sim: run an exported policy (Aliengo or A1 biped) in native MuJoCo with full contacts.
 
 Training uses MJX with only the feet colliding, 5 ms physics steps and 4 Newton iterations.
 Here the exported policy (export_policy.py: policy.npz + policy.json, run with NumPy by
 deploy/numpy_policy.py, as on the robot) drives `mujoco.MjData` on the CPU: every robot geom
 collides with the floor, the physics step is smaller (2 ms by default), MuJoCo's default
 solver settings, and the PD loop runs at the physics rate like a robot's low-level controller
-at the policy's 50 Hz targets. The command is vx = 1.0 m/s; the forces are evaluate.py's
-protocols (none, continuous, sudden). It reports the same tracking metrics as evaluate.py and
-whether the robot fell.
+at the policy's 50 Hz targets. The manifest's "robot" picks the scene, spawn, gains and the
+env's bookkeeping, each read from MjData with the env's own functions:
+
+  aliengo   command vx = 1.0 m/s (--command), evaluate.py's none, continuous or sudden
+            forces, on flat ground or a tile type; the episode ends at a fall.
+  a1_biped  command 0 (--command; it is to stand up on its hind legs), evaluate.py's none or
+            biped-impulse forces (--axis x or y of the heading frame), flat ground only; the
+            episode runs on after a fall (terminate_on_fall=False), every fall is counted.
+
+It reports evaluate.py's per-episode metrics (forward velocity and tracking error, falls, task
+reward and cost; the biped also the time stood up and r_ori).
 
     python export_policy.py runs/NAME/policy.npz
     python sim2sim.py runs/NAME/export --protocol sudden --terrain stairs_up --difficulty 0.3
+    python sim2sim.py runs/BIPED/export --protocol biped-impulse --axis y
     python sim2sim.py runs/NAME/export --video sim2sim.mp4      # where rendering works
     python sim2sim.py runs/NAME/export --viewer                  # with a display
 """
@@ -18,6 +27,7 @@ whether the robot fell.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -30,30 +40,46 @@ import numpy as np
 
 import evaluate
 from deploy.numpy_policy import NumpyPolicy
-from envs import aliengo, legged, terrain
+from envs import a1_biped, aliengo, legged, rewards, terrain
 
-PROTOCOLS = ("none", "continuous", "sudden")
-COMMAND = np.array([1.0, 0.0, 0.0])  # vx, vy, yaw rate: the paper's test command
+MODULES = {"aliengo": aliengo, "a1_biped": a1_biped}
+# evaluate.py's protocols for each robot (less the attack, which needs a trained attacker and
+# the privileged observation) and its commands (vx, vy, yaw rate): the paper's test command for
+# the Aliengo, standing still on the hind legs for the biped.
+PROTOCOLS = {"aliengo": ("none", "continuous", "sudden"), "a1_biped": ("none", "biped-impulse")}
+DEFAULT_COMMAND = {"aliengo": (1.0, 0.0, 0.0), "a1_biped": (0.0, 0.0, 0.0)}
+AXES = ("x", "y")  # biped-impulse: along the heading frame's x or y
 
 
-def full_contact_model(terrain_name: str, difficulty: float, physics_dt: float) -> mujoco.MjModel:
-    """The training scene on the same floor, with every robot geom colliding with the floor
-    (trunk, hips, thighs, calves, feet; no self-collisions) and MuJoCo's default solver."""
-    config = aliengo.AliengoConfig(terrain=terrain_name, terrain_difficulty=difficulty)
-    terrain_map = terrain.make_map(config.terrain, config.terrain_difficulty, config.terrain_map)
-    model = legged.load_scene(aliengo.SCENE_XML, terrain_map.heightfield, physics_dt)
+def full_contact_model(robot: str, terrain_name: str = "flat", difficulty: float = 0.5,
+                       physics_dt: float = 0.002):
+    """The robot's training scene on its floor, with every robot geom colliding with the floor
+    (trunk, hips, thighs, calves, feet; no self-collisions) and MuJoCo's default solver.
+    Returns (model, heightfield, spawn point (3,)): the Aliengo at the first tile's centre,
+    the biped at the origin of its flat floor, as A1BipedEnv.reset."""
+    if robot == "aliengo":
+        config = aliengo.AliengoConfig(terrain=terrain_name, terrain_difficulty=difficulty)
+        terrain_map = terrain.make_map(config.terrain, config.terrain_difficulty,
+                                       config.terrain_map)
+        heightfield, origin = terrain_map.heightfield, terrain_map.tile_origins[0, 0]
+    else:
+        heightfield, origin = terrain.flat_heightfield(), np.zeros(3)
+    model = legged.load_scene(MODULES[robot].SCENE_XML, heightfield, physics_dt)
     floor = model.geom("floor").id
-    robot = np.arange(model.ngeom) != floor
-    model.geom_contype[robot] = 0  # robot geoms never collide with each other...
-    model.geom_conaffinity[robot] = 1  # ...but all of them with the floor (contype 1)
+    robot_geoms = np.arange(model.ngeom) != floor
+    model.geom_contype[robot_geoms] = 0  # robot geoms never collide with each other...
+    model.geom_conaffinity[robot_geoms] = 1  # ...but all of them with the floor (contype 1)
+    # MuJoCo's broad phase first filters body pairs by these, compiled from the geoms' flags
+    # (without this only the bodies holding a foot would reach the floor).
+    model.body_contype[1:], model.body_conaffinity[1:] = 0, 1
     model.opt.iterations, model.opt.ls_iterations = 100, 50
-    return model, terrain_map
+    return model, heightfield, np.asarray(origin, np.float64)
 
 
 def proprio_frame(data: mujoco.MjData, command, last_action, default_joint_pos) -> np.ndarray:
-    """(45,) the observation frame of policy.json, from MjData as a robot's sensors give it:
-    MuJoCo's free-joint angular velocity is in the base frame (the IMU's gyro), gravity is
-    rotated into the base frame (the IMU's orientation estimate)."""
+    """(45,) the observation frame of policy.json (both robots), from MjData as a robot's
+    sensors give it: MuJoCo's free-joint angular velocity is in the base frame (the IMU's gyro),
+    gravity is rotated into the base frame (the IMU's orientation estimate)."""
     rot = data.xmat[1].reshape(3, 3)  # the trunk, body 1: base -> world
     kin = {"ang_vel": data.qvel[3:6], "gravity": rot.T @ np.array([0.0, 0.0, -1.0]),
            "q": data.qpos[7:19], "qd": data.qvel[6:18]}
@@ -61,32 +87,140 @@ def proprio_frame(data: mujoco.MjData, command, last_action, default_joint_pos) 
                       np.float64)
 
 
-def fell(data, floor: int, allowed: set, ground_height) -> bool:
-    """The training env's fall, from MjData: a robot geom other than the `allowed` ones (feet,
-    calves) touching the floor, |roll| > 0.8, |pitch| > 1.0 or the base below 0.15 m over the
-    ground."""
-    for contact in data.contact[:data.ncon]:
-        other = contact.geom2 if contact.geom1 == floor else contact.geom1
-        if floor in (contact.geom1, contact.geom2) and other not in allowed:
-            return True
-    rot = data.xmat[1].reshape(3, 3)
-    roll, pitch = np.arctan2(rot[2, 1], rot[2, 2]), np.arcsin(np.clip(-rot[2, 0], -1, 1))
-    height = data.qpos[2] - ground_height(data.qpos[:2])
-    return bool(abs(roll) > 0.8 or abs(pitch) > 1.0 or height < 0.15)
+def floor_contacts(model: mujoco.MjModel, data: mujoco.MjData) -> set:
+    """The robot geoms touching the floor now (MjData's contacts)."""
+    floor = model.geom("floor").id
+    return {c.geom2 if c.geom1 == floor else c.geom1
+            for c in data.contact[:data.ncon] if floor in (c.geom1, c.geom2)}
+
+
+# ------------------------------------------------------------------ each env's bookkeeping
+
+
+class AliengoWatch:
+    """The Aliengo env's bookkeeping, from MjData after each control step: forward velocity
+    and R_task in the base frame, and its fall, which ends the episode as in training: a robot
+    geom other than the feet and calves on the floor, |roll| > 0.8, |pitch| > 1.0 or the base
+    below 0.15 m over the ground."""
+
+    ends_at_fall = True
+
+    def __init__(self, model, ground_height, command):
+        self.model, self.ground_height, self.command = model, ground_height, command
+        self.allowed = {model.geom(f"{leg}_{part}").id
+                        for leg in aliengo.LEGS for part in ("foot", "calf")}
+
+    def __call__(self, data) -> dict:
+        rot = data.xmat[1].reshape(3, 3)
+        lin_vel, ang_vel = rot.T @ data.qvel[:3], data.qvel[3:6]  # base frame
+        task = (aliengo.TASK_REWARD_SCALES["tracking_lin_vel"]
+                * rewards.tracking_lin_vel(lin_vel[:2], self.command[:2])
+                + aliengo.TASK_REWARD_SCALES["tracking_ang_vel"]
+                * rewards.tracking_ang_vel(ang_vel[2], self.command[2]))
+        roll, pitch = np.arctan2(rot[2, 1], rot[2, 2]), np.arcsin(np.clip(-rot[2, 0], -1, 1))
+        height = data.qpos[2] - self.ground_height(data.qpos[:2])
+        fell = (bool(floor_contacts(self.model, data) - self.allowed)
+                or abs(roll) > 0.8 or abs(pitch) > 1.0 or height < 0.15)
+        return {"vx": float(lin_vel[0]), "task_reward": float(task), "fell": bool(fell),
+                "stood_up": 0.0}
+
+
+@functools.lru_cache(maxsize=None)
+def _biped_env() -> a1_biped.A1BipedEnv:
+    """The evaluation's biped env (falls do not end the episode), for its functions."""
+    return a1_biped.A1BipedEnv(a1_biped.A1BipedConfig(
+        randomise=False, obs_noise=0.0, terminate_on_fall=False))
+
+
+@jax.jit
+def biped_bookkeeping(qpos, qvel, geom_xpos, link_contacts, command, stood_up, down) -> dict:
+    """A1BipedEnv.step's bookkeeping with the env's own functions, from MjData's arrays:
+    kinematics in the heading frame, foot contacts, standing up, the fall (trunk on the floor
+    or base below 0.12 m; once stood up also a front thigh, calf or foot on the floor or base
+    below 0.3 m), counted once until it stands up again, r_ori and R_task. link_contacts (9,)
+    are a1_biped.P_LINKS' floor contacts, from MjData here (geometric in training)."""
+    env = _biped_env()
+    data = types.SimpleNamespace(qpos=qpos, qvel=qvel, geom_xpos=geom_xpos)
+    kin = env._kinematics(data)
+    feet = env._foot_contacts(data)
+    finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+    standing = env._is_standing(kin, feet)
+    falling = env._falls(kin, feet, link_contacts, stood_up, finite)
+    r_ori = rewards.orientation_alignment(kin["v_f"], a1_biped.V_STAR)
+    scales = a1_biped.TASK_REWARD_SCALES
+    task = r_ori * (scales["tracking_lin_vel"] * rewards.tracking_lin_vel(kin["lin_vel"][:2],
+                                                                          command[:2])
+                    + scales["tracking_ang_vel"] * rewards.tracking_ang_vel(kin["yaw_rate"],
+                                                                            command[2]))
+    return {  # as in A1BipedEnv.step
+        "vx": kin["lin_vel"][0], "task_reward": task, "r_ori": r_ori,
+        "fell": falling & (down == 0),
+        "stood_up": (((stood_up > 0) | standing) & ~falling).astype(jnp.float32),
+        "down": jnp.where(standing & ~falling, False, (down > 0) | falling).astype(jnp.float32),
+    }
+
+
+class BipedWatch:
+    """The A1 biped env's bookkeeping (biped_bookkeeping), from MjData after each control step;
+    falls do not end the episode (terminate_on_fall=False, as in evaluate.py)."""
+
+    ends_at_fall = False
+
+    def __init__(self, model, command):
+        self.model, self.command = model, jnp.asarray(command, jnp.float32)
+        self.links = [model.geom(name).id for name in a1_biped.P_LINKS]
+        self.stood_up = self.down = jnp.float32(0.0)
+
+    def __call__(self, data) -> dict:
+        touching = floor_contacts(self.model, data)
+        links = np.array([g in touching for g in self.links], np.float32)
+        out = biped_bookkeeping(data.qpos, data.qvel, data.geom_xpos, links, self.command,
+                                self.stood_up, self.down)
+        self.stood_up, self.down = out["stood_up"], out["down"]
+        return {"vx": float(out["vx"]), "task_reward": float(out["task_reward"]),
+                "fell": bool(out["fell"]), "stood_up": float(out["stood_up"]),
+                "r_ori": float(out["r_ori"])}
+
+
+def force_function(protocol: str, axis: str, seed: int):
+    """evaluate.py's force schedule for one episode: jitted (control step, trunk rotation
+    (3, 3)) -> (3,) N, world frame; biped-impulse pushes along the heading frame's axis."""
+    rngs = jax.random.split(jax.random.PRNGKey(seed), 1)
+    schedules = {
+        "none": lambda step, yaw: evaluate.no_force(step, rngs),
+        "continuous": lambda step, yaw: evaluate.continuous_force(step, rngs),
+        "sudden": lambda step, yaw: evaluate.sudden_force(step, rngs),
+        "biped-impulse": lambda step, yaw: evaluate.biped_impulse_force(
+            step, rngs, yaw, AXES.index(axis)),
+    }
+    schedule = schedules[protocol]
+    return jax.jit(lambda step, rot: schedule(step, a1_biped.heading_yaw(rot)[None])[0])
+
+
+# ------------------------------------------------------------------ one episode
 
 
 def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
         difficulty: float = 0.5, seconds: float = 20.0, physics_dt: float = 0.002,
-        seed: int = 0, open_viewer=None) -> dict:
-    """One episode. Returns metrics plus the per-step records (vx, force, qpos).
-    open_viewer(model, data), if given, returns a viewer synced after every control step."""
+        seed: int = 0, open_viewer=None, command=None, axis: str = "x") -> dict:
+    """One episode. Returns metrics plus the per-step records (vx, force, qpos, ...).
+    command: (vx, vy, yaw rate), default DEFAULT_COMMAND[robot].
+    open_viewer(model, data), if given, returns a viewer synced after every control step.
+    Raises ValueError (one line) for a protocol or terrain the policy's robot does not run."""
     policy = NumpyPolicy(os.path.join(export_dir, "policy.npz"),
                          os.path.join(export_dir, "policy.json"))
     manifest = policy.manifest
-    if manifest["robot"] != "aliengo":
-        raise ValueError(f"sim2sim runs Aliengo policies; this one is for {manifest['robot']}")
-    model, terrain_map = full_contact_model(terrain_name, difficulty, physics_dt)
-    field = terrain_map.heightfield
+    robot = manifest["robot"]
+    if robot not in MODULES:
+        raise ValueError(f"sim2sim runs aliengo and a1_biped policies; this one is for {robot}")
+    if protocol not in PROTOCOLS[robot]:
+        raise ValueError(f"--protocol: {protocol} does not apply to the {robot} policy; "
+                         f"choose one of {', '.join(PROTOCOLS[robot])}")
+    if robot == "a1_biped" and terrain_name != "flat":
+        raise ValueError(f"--terrain: the A1 biped runs on flat ground only, got {terrain_name}")
+    module = MODULES[robot]
+    command = np.asarray(DEFAULT_COMMAND[robot] if command is None else command, np.float64)
+    model, field, origin = full_contact_model(robot, terrain_name, difficulty, physics_dt)
     heights = jnp.asarray(field.heights)
 
     def ground_height(xy):
@@ -100,36 +234,33 @@ def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
     default_joint_pos = np.asarray(manifest["default_joint_pos"])
     history_length = manifest["observation"]["history_length"]
 
-    # Start at the first tile's centre, standing in the nominal pose, feet 5 mm up.
+    # The env's reset, nominal: standing on four legs in the default pose, facing +x, the
+    # lowest foot 5 mm above the ground.
     data = mujoco.MjData(model)
-    data.qpos[:3] = terrain_map.tile_origins[0, 0]
+    data.qpos[:3] = origin
     data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
     data.qpos[7:19] = default_joint_pos
     mujoco.mj_kinematics(model, data)
-    feet = np.array([data.geom_xpos[model.geom(f"{leg}_foot").id] for leg in aliengo.LEGS])
+    feet = np.array([data.geom_xpos[model.geom(f"{leg}_foot").id] for leg in module.LEGS])
     radius = model.geom_size[model.geom("FR_foot").id, 0]
     data.qpos[2] += max(ground_height(f[:2]) - f[2] for f in feet) + radius + 0.005
     mujoco.mj_forward(model, data)
 
-    force_fn = {"none": evaluate.no_force, "continuous": evaluate.continuous_force,
-                "sudden": evaluate.sudden_force}[protocol]
-    force_fn = jax.jit(force_fn)
-    rngs = jax.random.split(jax.random.PRNGKey(seed), 1)
+    force_fn = force_function(protocol, axis, seed)
     trunk = model.body("trunk").id
-    floor = model.geom("floor").id
-    allowed = {model.geom(f"{leg}_{part}").id for leg in aliengo.LEGS for part in ("foot", "calf")}
+    watch = (AliengoWatch(model, ground_height, command) if robot == "aliengo"
+             else BipedWatch(model, command))
 
     viewer = None if open_viewer is None else open_viewer(model, data)
     last_action = np.zeros(12)
-    frame = proprio_frame(data, COMMAND, last_action, default_joint_pos)
+    frame = proprio_frame(data, command, last_action, default_joint_pos)
     history = np.tile(frame, (history_length, 1))
     steps = int(round(seconds / control_dt))
-    records = {"vx": [], "force": [], "qpos": []}
-    fall_step = None
+    records = {"force": [], "qpos": []}
     for step in range(steps):
         action = np.clip(policy.act(history.reshape(-1)), -policy.action_clip, policy.action_clip)
         q_target = default_joint_pos + policy.action_scale * action
-        force = np.asarray(force_fn(step, rngs))[0]
+        force = np.asarray(force_fn(step, data.xmat[trunk].reshape(3, 3)))
         data.xfrc_applied[trunk, :3] = force
         for _ in range(substeps):  # the robot's low-level PD loop
             tau = kp * (q_target - data.qpos[7:19]) - kd * data.qvel[6:18]
@@ -137,35 +268,70 @@ def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
             mujoco.mj_step(model, data)
         if viewer is not None:
             viewer.sync()
-        rot = data.xmat[trunk].reshape(3, 3)
-        records["vx"].append(float((rot.T @ data.qvel[:3])[0]))
+        for name, value in watch(data).items():
+            records.setdefault(name, []).append(value)
         records["force"].append(force)
         records["qpos"].append(data.qpos.copy())
-        if fell(data, floor, allowed, ground_height):
-            fall_step = step
+        if records["fell"][-1] and watch.ends_at_fall:
             break
         last_action = action
-        frame = proprio_frame(data, COMMAND, last_action, default_joint_pos)
+        frame = proprio_frame(data, command, last_action, default_joint_pos)
         history = np.concatenate([history[1:], frame[None]])
-
     if viewer is not None:
         viewer.close()
-    vx = np.array(records["vx"] + [0.0] * (steps - len(records["vx"])))  # 0 after a fall
+
+    # evaluate.py's metrics, as one seed; after the Aliengo's fall it counts as stopped.
+    records = {k: np.asarray(v) for k, v in records.items()}
+    records["cost"] = np.maximum(module.R_TASK_MAX - records["task_reward"], 0.0)
+
+    def padded(name):  # (steps, 1), zeros after an Aliengo's fall (masked as stopped)
+        value = records[name].astype(np.float64)
+        return np.concatenate([value, np.zeros((steps - len(value),) + value.shape[1:])])[:, None]
+
+    per_seed, _ = evaluate.episode_metrics(
+        {k: padded(k) for k in ("vx", "cost", "task_reward", "fell", "stood_up", "force")},
+        command[0], control_dt, module.R_TASK_MAX, stop_at_fall=watch.ends_at_fall)
+    metrics = {k: float(v[0]) for k, v in per_seed.items()}
+    fell = metrics.pop("fell") > 0
+    time_to_fall = metrics.pop("time_to_first_fall_s")
+    if robot == "a1_biped":
+        metrics["mean_r_ori"] = float(records["r_ori"].mean())
+    else:
+        del metrics["stood_up_fraction"]
     return {
-        "protocol": protocol, "terrain": terrain_name, "difficulty": difficulty,
-        "physics_dt": physics_dt, "seconds": seconds, "seed": seed,
-        "fell": fall_step is not None,
-        "time_to_fall_s": None if fall_step is None else (fall_step + 1) * control_dt,
-        "mean_vx": float(vx.mean()), "tracking_error": float(np.abs(vx - COMMAND[0]).mean()),
-        "records": {k: np.asarray(v) for k, v in records.items()},
+        "robot": robot, "protocol": protocol,
+        "axis": axis if protocol == "biped-impulse" else None, "terrain": terrain_name,
+        "difficulty": difficulty, "command": command.tolist(), "physics_dt": physics_dt,
+        "seconds": seconds, "seed": seed,
+        "fell": fell, "time_to_fall_s": time_to_fall if fell else None, **metrics,
+        "records": records,
     }
+
+
+def summary(result: dict) -> str:
+    """One line: velocity, tracking, falls (and for the biped the time stood up)."""
+    line = (f"{result['robot']}, {result['protocol']} on {result['terrain']}: mean vx "
+            f"{result['mean_vx']:.2f} m/s, tracking error {result['tracking_error']:.2f} m/s, "
+            f"{'fell at %.2f s' % result['time_to_fall_s'] if result['fell'] else 'no fall'}")
+    if result["robot"] == "a1_biped":
+        line += (f", {int(result['falls'])} falls, stood up {result['stood_up_fraction']:.0%} "
+                 f"of the time, mean r_ori {result['mean_r_ori']:.2f}")
+    return line
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("export_dir", help="folder with export_policy.py's policy.npz and .json")
-    parser.add_argument("--protocol", default="none", choices=PROTOCOLS)
-    parser.add_argument("--terrain", default="flat", help="flat or a tile type, e.g. stairs_up")
+    parser.add_argument("--protocol", default="none",
+                        choices=tuple(dict.fromkeys(p for ps in PROTOCOLS.values() for p in ps)),
+                        help="aliengo: none, continuous, sudden; a1_biped: none, biped-impulse")
+    parser.add_argument("--axis", default="x", choices=AXES,
+                        help="biped-impulse: push along the heading frame's x or y")
+    parser.add_argument("--command", type=float, nargs=3, default=None,
+                        metavar=("VX", "VY", "YAW_RATE"),
+                        help="m/s, m/s, rad/s; default 1 0 0 (aliengo), 0 0 0 (a1_biped)")
+    parser.add_argument("--terrain", default="flat",
+                        help="flat or a tile type, e.g. stairs_up (a1_biped: flat only)")
     parser.add_argument("--difficulty", type=float, default=0.5)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--physics-dt", type=float, default=0.002, help="s; must divide 0.02")
@@ -198,7 +364,8 @@ def main(argv=None) -> int:
         open_viewer = mujoco.viewer.launch_passive
     try:
         result = run(args.export_dir, args.protocol, args.terrain, args.difficulty,
-                     args.seconds, args.physics_dt, args.seed, open_viewer)
+                     args.seconds, args.physics_dt, args.seed, open_viewer, args.command,
+                     args.axis)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -206,12 +373,10 @@ def main(argv=None) -> int:
     out = args.out or os.path.join(args.export_dir, "sim2sim.json")
     with open(out, "w") as f:
         json.dump(result, f, indent=2)
-    print(f"{args.protocol} on {args.terrain}: mean vx {result['mean_vx']:.2f} m/s, tracking "
-          f"error {result['tracking_error']:.2f} m/s, "
-          f"{'fell at %.2f s' % result['time_to_fall_s'] if result['fell'] else 'no fall'}; "
-          f"wrote {out}")
+    print(f"{summary(result)}; wrote {out}")
     if args.video:
-        model, _ = full_contact_model(args.terrain, args.difficulty, args.physics_dt)
+        model, _, _ = full_contact_model(result["robot"], args.terrain, args.difficulty,
+                                         args.physics_dt)
         env = types.SimpleNamespace(mj_model=model, trunk_body_id=model.body("trunk").id)
         try:
             evaluate.render_video(env, records["qpos"], records["force"], args.video, 0.02)

@@ -43,7 +43,11 @@ def timed(fn, state, repeats: int):
     return compile_s, statistics.median(times)
 
 
-def measure(env, batch_size: int, unroll: int, repeats: int) -> dict:
+def timed_rollout(env, batch_size: int, unroll: int, repeats: int):
+    """(compile s, median s per call) of unroll vmapped env steps with random actions in
+    [-1, 1] and random forces up to the env's max force."""
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch_size))
+
     def one_step(state, rng):
         k_action, k_force = jax.random.split(rng)
         action = jax.random.uniform(k_action, (batch_size, env.action_size), minval=-1, maxval=1)
@@ -54,8 +58,11 @@ def measure(env, batch_size: int, unroll: int, repeats: int) -> dict:
     def rollout(state, rng):
         return jax.lax.scan(one_step, state, jax.random.split(rng, unroll))[0]
 
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch_size))
-    compile_s, seconds = timed(rollout, state, repeats)
+    return timed(rollout, state, repeats), state
+
+
+def measure(env, batch_size: int, unroll: int, repeats: int) -> dict:
+    (compile_s, seconds), state = timed_rollout(env, batch_size, unroll, repeats)
 
     # Reference: bare physics from the same standing states, holding their torques.
     physics_steps = unroll * env.config.decimation

@@ -1,6 +1,6 @@
 """hinf_ppo_aliengo.py: advantage estimation, the H-infinity pieces against hand values, a
-disturber that learns, and the script end to end (all variants, checkpoint, resume,
-determinism, NaN and bad input)."""
+disturber that learns, and the script end to end (the ours variant, checkpoint, resume,
+determinism, NaN and bad input; the other variants in test_hinf_ppo_variants.py)."""
 
 import json
 import os
@@ -215,9 +215,8 @@ VARIANT_FLAGS = {
 }
 
 
-@pytest.mark.parametrize("name", list(VARIANT_FLAGS))
-def test_each_variant_trains_checkpoints_and_resumes(workdir, name):
-    hp.main(tiny(name, **VARIANT_FLAGS[name]))
+def check_variant_run(name):
+    """A 2-iteration run of VARIANT_FLAGS[name] wrote its files and logged what it should."""
     checkpoint = os.path.join("runs", name, "checkpoint.npz")
     policy = os.path.join("runs", name, "policy.npz")
     assert os.path.isfile(checkpoint) and os.path.isfile(policy)
@@ -239,24 +238,24 @@ def test_each_variant_trains_checkpoints_and_resumes(workdir, name):
         assert all(0.0 <= level <= 9.0 for level in levels) and max(levels) > 0.0
     else:
         assert levels == [0.0, 0.0]
+    return checkpoint
 
+
+def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdir):
+    """The other variants: test_hinf_ppo_variants.py. Same seed, same metrics: a run stopped
+    at 2 and resumed to 3 logs exactly what an uninterrupted 3-iteration run logs."""
+    hp.main(tiny("ours", **VARIANT_FLAGS["ours"]))
+    checkpoint = check_variant_run("ours")
     hp.main(hp.Args(resume=checkpoint, iterations=3))
-    assert [r["iteration"] for r in read_log(name)] == [1, 2, 3]
+    resumed = read_log("ours")
+    assert [r["iteration"] for r in resumed] == [1, 2, 3]
 
-
-def test_same_seed_same_metrics_and_resume_matches_an_uninterrupted_run(workdir):
-    hp.main(tiny("straight_a", iterations=3, variant="ours"))
-    hp.main(tiny("straight_b", iterations=3, variant="ours"))
-    a, b = read_log("straight_a"), read_log("straight_b")
-    assert [comparable(r) for r in a] == [comparable(r) for r in b]
-    if not os.path.isfile(os.path.join("runs", "ours", "checkpoint.npz")):
-        hp.main(tiny("ours", variant="ours"))
-        hp.main(hp.Args(resume=os.path.join("runs", "ours", "checkpoint.npz"), iterations=3))
-    resumed = read_log("ours")[-1]  # iteration 3 after a resume at 2
-    assert comparable(resumed) == comparable(a[-1])
+    hp.main(tiny("straight", iterations=3, variant="ours"))
+    straight = read_log("straight")
+    assert [comparable(r) for r in straight] == [comparable(r) for r in resumed]
     other_seed = tiny("other_seed", iterations=1, variant="ours", seed=2)
     hp.main(other_seed)
-    assert comparable(read_log("other_seed")[0]) != comparable(a[0])
+    assert comparable(read_log("other_seed")[0]) != comparable(straight[0])
 
 
 def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir, monkeypatch):
@@ -289,7 +288,8 @@ def test_bad_input_is_one_clear_line(workdir):
     assert "--eta" in error_of(eta=0.0)
     assert "--eta" in error_of(eta=-1.0)
     assert "--max-force" in error_of(max_force=-5.0)
-    assert "--num-envs" in error_of(num_envs=9)
+    assert "--num-minibatches" in error_of(rollout_length=5)  # T / M steps per minibatch
+    assert "--num-devices" in error_of(num_devices=-1)
     assert "--variant" in error_of(variant="best")
     assert "--disturber" in error_of(disturber="wind")
     assert "--terrain" in error_of(terrain="moon")

@@ -156,7 +156,8 @@ def test_bad_input_is_one_clear_line(workdir):
     assert "--eta" in error_of(eta=0.0)
     assert "--max-force" in error_of(max_force=-5.0)
     assert "--max-force" in error_of(max_force=0.0)  # with a disturber on
-    assert "--num-envs" in error_of(num_envs=9)
+    assert "--num-minibatches" in error_of(rollout_length=5)  # T / M steps per minibatch
+    assert "--num-devices" in error_of(num_devices=-1)
     assert "--episode-length-s" in error_of(episode_length_s=0.0)
     assert "--disturber" in error_of(disturber="wind")
     # the quadruped's ablations are not biped variants (Section 5.4 compares two)

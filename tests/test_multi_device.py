@@ -1,0 +1,133 @@
+"""Data-parallel training: the environments split over two (CPU) devices must train exactly as
+on one device, within floating-point tolerance.
+
+XLA fixes the number of host devices when JAX starts, so the two-device check runs in a
+subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=2 (the device count
+XLA gives a CPU for testing multi-device code).
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import hinf_ppo_aliengo as hp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Runs in the subprocess. One device, two iterations; two devices, two iterations with a
+# checkpoint after the first; the two-device checkpoint resumed on one device for the second.
+CHECK = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+import hinf_ppo_aliengo as hp
+
+def build(num_devices):
+    args = hp.validate(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
+                               actor_hidden=(32, 32), critic_hidden=(32, 32), terrain="flat",
+                               num_devices=num_devices, run_name="multi_device"))
+    env, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
+    ts, sharding = hp.init_train_state(args, batched_env, networks, optimiser,
+                                       disturber_optimiser, hp.make_mesh(args))
+    step = hp.make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
+                              sharding)
+    return args, ts, sharding, step
+
+def floats(metrics):
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+out = {"devices": len(jax.devices())}
+_, ts, sharding1, step1 = build(1)
+out["one"] = []
+for _ in range(2):
+    ts, metrics = step1(ts)
+    out["one"].append(floats(metrics))
+one_params = jax.device_get(ts.params)
+
+args, ts2, _, step2 = build(2)
+out["env_rows_per_device"] = sorted(
+    s.data.shape[0] for s in ts2.env_state.obs["state"].addressable_shards)
+out["two"] = []
+for i in range(2):
+    ts2, metrics = step2(ts2)
+    out["two"].append(floats(metrics))
+    if i == 0:
+        hp.save_checkpoint("two_devices.npz", ts2, args)
+out["replicas_identical"] = all(
+    all(np.array_equal(np.asarray(leaf.addressable_shards[0].data), np.asarray(s.data))
+        for s in leaf.addressable_shards)
+    for leaf in jax.tree.leaves((ts2.params, ts2.opt_state, ts2.obs_stats, ts2.eta, ts2.lam)))
+out["max_param_difference"] = max(
+    float(np.max(np.abs(a - b)))
+    for a, b in zip(jax.tree.leaves(one_params), jax.tree.leaves(jax.device_get(ts2.params))))
+
+resumed = hp.to_devices(hp.load_checkpoint("two_devices.npz", ts), sharding1)
+resumed, metrics = step1(resumed)
+out["resumed_on_one"] = floats(metrics)
+
+try:
+    hp.make_mesh(hp.validate(hp.Args(num_envs=7, num_devices=2, run_name="x")))
+except hp.UserError as error:
+    out["odd_envs_error"] = str(error)
+print("RESULT " + json.dumps(out))
+"""
+
+COMPARED = ("value_loss", "cost_value_loss", "ppo_objective", "l_hinf_surrogate", "kl",
+            "entropy", "disturber_objective", "l_hinf", "eta", "lam", "reward", "cost",
+            "force_N", "learning_rate")
+
+
+@pytest.fixture(scope="module")
+def two_device_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("multi_device")
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "PYTHONPATH": REPO, "TF_CPP_MIN_LOG_LEVEL": "3"}
+    done = subprocess.run([sys.executable, "-c", CHECK, os.path.join(REPO, ".jax_cache")],
+                          cwd=workdir, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    line = [x for x in done.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def assert_same_metrics(a: dict, b: dict):
+    for name in COMPARED:
+        assert a[name] == pytest.approx(b[name], rel=1e-4, abs=1e-5), name
+
+
+def test_two_devices_train_as_one(two_device_run):
+    run = two_device_run
+    assert run["devices"] == 2
+    assert run["env_rows_per_device"] == [4, 4]  # 8 envs split, not replicated
+    for one, two in zip(run["one"], run["two"]):
+        assert_same_metrics(one, two)
+    # the second iteration moved the parameters: the match is not of two untouched states
+    assert run["one"][0]["value_loss"] != run["one"][1]["value_loss"]
+    assert run["max_param_difference"] < 1e-5
+
+
+def test_parameters_identical_on_every_device(two_device_run):
+    assert two_device_run["replicas_identical"]
+
+
+def test_two_device_checkpoint_resumes_on_one_device(two_device_run):
+    assert_same_metrics(two_device_run["resumed_on_one"], two_device_run["one"][1])
+
+
+def test_envs_must_split_evenly(two_device_run):
+    assert "--num-envs" in two_device_run["odd_envs_error"]
+
+
+def test_device_and_process_flags_are_checked():
+    one_device = hp.validate(hp.Args(num_devices=64, run_name="x"))
+    with pytest.raises(hp.UserError, match="--num-devices: 64 requested"):
+        hp.make_mesh(one_device)
+    with pytest.raises(hp.UserError, match="--num-devices"):
+        hp.validate(hp.Args(num_devices=-1, run_name="x"))
+    with pytest.raises(hp.UserError, match="--num-processes"):
+        hp.connect_processes(hp.Args(coordinator_address="localhost:12345", run_name="x"))
+    with pytest.raises(hp.UserError, match="does not divide --rollout-length"):
+        hp.validate(hp.Args(rollout_length=10, num_minibatches=4, run_name="x"))
