@@ -181,7 +181,9 @@ class AliengoEnv(Env):
             config.terrain, config.terrain_difficulty, config.terrain_map)
         self.heightfield = self.terrain_map.heightfield
         self.mj_model = load_model(config, self.heightfield)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        # on this process's own device (MJX's default, jax.devices()[0], is process 0's
+        # under jax.distributed, which other processes cannot read)
+        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         m = self.mj_model
 
         def body(name):
@@ -212,7 +214,7 @@ class AliengoEnv(Env):
         self.episode_steps = int(round(config.episode_length_s / config.dt))
         self.command_resample_steps = int(round(config.command_resample_s / config.dt))
         self.R_task_max = R_TASK_MAX
-        self._data_template = mjx.put_data(m, mujoco.MjData(m))
+        self._data_template = mjx.put_data(m, mujoco.MjData(m), device=jax.local_devices()[0])
         self._noise_scales = legged.noise_scales(config.obs_noise)
 
     # ----------------------------------------------------------------- Brax Env properties

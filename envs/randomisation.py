@@ -35,14 +35,16 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 CONTACT_TIMECONST = 0.02  # s, MuJoCo's default solref timeconst
 # (damping ratio zeta, measured restitution e) of the floor contact; see the module docstring.
-RESTITUTION_TABLE = jnp.array([
+# NumPy, not jnp: importing envs must not start JAX's backend (jax.distributed comes first).
+RESTITUTION_TABLE = np.array([
     [0.0, 1.056], [0.05, 0.900], [0.1, 0.789], [0.2, 0.607], [0.3, 0.477], [0.4, 0.386],
     [0.5, 0.315], [0.6, 0.262], [0.7, 0.220], [0.8, 0.187], [1.0, 0.139], [1.2, 0.107],
     [1.5, 0.075],
-])
+], np.float32)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -131,3 +131,27 @@ def test_device_and_process_flags_are_checked():
         hp.connect_processes(hp.Args(coordinator_address="localhost:12345", run_name="x"))
     with pytest.raises(hp.UserError, match="does not divide --rollout-length"):
         hp.validate(hp.Args(rollout_length=10, num_minibatches=4, run_name="x"))
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_device(two_device_run, tmp_path):
+    """Multi-host through jax.distributed, as two processes of one CPU device each on this
+    machine (gloo collectives): the same losses as one device (about a minute)."""
+    env = {**os.environ, "PYTHONPATH": REPO, "TF_CPP_MIN_LOG_LEVEL": "3",
+           "JAX_COMPILATION_CACHE_DIR": os.path.join(REPO, ".jax_cache")}
+    env.pop("XLA_FLAGS", None)
+    flags = ["--num-envs", "8", "--rollout-length", "4", "--num-minibatches", "2",
+             "--update-epochs", "2", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
+             "--terrain", "flat", "--iterations", "2", "--run-name", "two_processes",
+             "--coordinator-address", "localhost:12391", "--num-processes", "2"]
+    processes = [subprocess.Popen([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"),
+                                   *flags, "--process-id", str(i)], cwd=tmp_path, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                 for i in range(2)]
+    outputs = [p.communicate(timeout=600)[0] for p in processes]
+    assert all(p.returncode == 0 for p in processes), outputs
+    assert "devices=2 processes=2" in outputs[0] and "it " not in outputs[1]  # one writer
+    with open(tmp_path / "runs" / "two_processes" / "metrics.jsonl") as f:
+        log = [json.loads(line) for line in f]
+    for one, two in zip(two_device_run["one"], log):
+        assert_same_metrics(one, two)
