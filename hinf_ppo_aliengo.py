@@ -73,6 +73,9 @@ class Args:
     """parallel environments (the paper: 4096)"""
     episode_length_s: float = 20.0
     """episode time-out, s"""
+    impl: str = "jax"
+    """MJX implementation: jax (default) | warp (MuJoCo Warp, for NVIDIA GPUs; needs pip install
+    -r requirements-warp.txt)"""
 
     # --- devices (data parallel: the environments split over devices, parameters replicated)
     num_devices: int = 0
@@ -187,6 +190,17 @@ def validate(args: Args) -> Args:
                         f"choose one of {', '.join(terrain.TERRAIN_NAMES)}")
     if not 0.0 <= args.terrain_difficulty <= 1.0:
         raise UserError(f"--terrain-difficulty: must be in [0, 1], got {args.terrain_difficulty}")
+    if args.impl not in ("jax", "warp"):
+        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; choose jax or warp")
+    if args.impl == "warp":
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            raise UserError("--impl warp: needs warp-lang "
+                            "(pip install -r requirements-warp.txt)") from None
+        if args.terrain == "curriculum":  # BatchedEnv.step indexes every leaf of the fresh states
+            raise UserError("--impl warp: does not run with --terrain curriculum yet (Warp's "
+                            "contact buffer has no env axis); choose flat or one tile type")
     if args.run_name is None:
         variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
         args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
@@ -203,7 +217,7 @@ from flax import struct  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from envs import AliengoConfig, AliengoEnv, disturbance, terrain  # noqa: E402
+from envs import AliengoConfig, AliengoEnv, disturbance, legged, terrain  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Environment wrapper: batching, auto-reset, the disturbance field
@@ -211,8 +225,12 @@ from envs import AliengoConfig, AliengoEnv, disturbance, terrain  # noqa: E402
 
 
 def tree_where(mask, on_true, on_false):
-    """Per-environment select between two batched pytrees; mask (num_envs,)."""
+    """Per-environment select between two batched pytrees; mask (num_envs,). Leaves without
+    the env axis are on_false's: with --impl warp, MuJoCo Warp's contact buffer (shared by all
+    environments and refilled by every physics step) and its empty arrays."""
     def select(a, b):
+        if a.ndim == 0 or a.shape[0] != mask.shape[0]:
+            return b
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
     return jax.tree.map(select, on_true, on_false)
 
@@ -675,17 +693,21 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
 
     def epoch(carry, rng):
         # Each env's T steps in a random order of its own, cut into M slices of T / M steps; a
-        # minibatch holds one slice of every env (T / M x N transitions). Shuffling along time
+        # minibatch holds one slice of every env (N x T / M transitions). Shuffling along time
         # only keeps the env axis in place, so with the envs split over devices every device
         # shuffles its own envs, without communication and as on one device.
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
-        minibatches = jax.tree.map(
-            lambda x: x[time_order, env_index].reshape(
-                (args.num_minibatches, steps_per_minibatch) + x.shape[1:]),
-            batch)  # leaves (M, T / M, N, ...)
-        return jax.lax.scan(minibatch_step, carry, minibatches)
+
+        def minibatches_of(x):  # (T, N, ...) -> (M, N x T / M, ...), rows env-major
+            x = x[time_order, env_index].reshape(
+                (args.num_minibatches, steps_per_minibatch) + x.shape[1:])
+            # flat rows feed the networks' matmuls ~10% faster than (T / M, N) on a CPU; env-major,
+            # each device's rows stay one block
+            return jnp.swapaxes(x, 1, 2).reshape((args.num_minibatches, -1) + x.shape[3:])
+
+        return jax.lax.scan(minibatch_step, carry, jax.tree.map(minibatches_of, batch))
 
     rng, epoch_rng = jax.random.split(ts.rng)
     carry = (ts.params, ts.opt_state, ts.disturber_params, ts.disturber_opt_state,
@@ -741,6 +763,9 @@ def make_mesh(args: Args) -> Mesh:
         raise UserError(f"--num-devices: {count} requested, {len(devices)} available")
     if args.num_envs % count:
         raise UserError(f"--num-envs: {args.num_envs} does not split over {count} devices")
+    if args.impl == "warp" and count > 1:  # Warp's shared contact buffer has no env axis
+        raise UserError(f"--impl warp: runs on one device for now ({count} requested); "
+                        "add --num-devices 1")
     return Mesh(np.array(devices[:count]), ("envs",))
 
 
@@ -816,7 +841,8 @@ def make_training(args: Args):
     """The env, its batched wrapper, the four networks and the two optimisers of a run."""
     env = AliengoEnv(AliengoConfig(terrain=args.terrain, terrain_difficulty=args.terrain_difficulty,
                                    max_force=args.max_force,
-                                   episode_length_s=args.episode_length_s))
+                                   episode_length_s=args.episode_length_s, impl=args.impl,
+                                   naconmax=legged.WARP_CONTACTS_PER_ENV * args.num_envs))
     batched_env = BatchedEnv(env, args.num_envs)
     networks = make_networks(args, env)
     optimiser = make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)

@@ -148,6 +148,14 @@ class AliengoConfig:
     min_base_height: float = 0.15  # m
     sim_dt: float = 0.005  # s
     decimation: int = 4  # physics substeps per control step
+    # MJX implementation: "jax" (MJX in JAX, any device) or "warp" (MuJoCo Warp, for NVIDIA
+    # GPUs; needs pip install -r requirements-warp.txt; see envs/legged.py put_mjx).
+    impl: str = "jax"
+    # MuJoCo Warp only, its preallocated buffers (envs/legged.py WARP_*): contacts in all, one
+    # buffer shared by every environment of a vmapped call (the default holds 8192 envs), and
+    # constraint rows per environment.
+    naconmax: int = legged.WARP_CONTACTS_PER_ENV * 8192
+    njmax: int = legged.WARP_NJMAX
 
     def __post_init__(self):
         if self.terrain not in terrain.TERRAIN_NAMES:
@@ -181,9 +189,8 @@ class AliengoEnv(Env):
             config.terrain, config.terrain_difficulty, config.terrain_map)
         self.heightfield = self.terrain_map.heightfield
         self.mj_model = load_model(config, self.heightfield)
-        # on this process's own device (MJX's default, jax.devices()[0], is process 0's
-        # under jax.distributed, which other processes cannot read)
-        self.mjx_model = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
+        # MJX model and data template for config.impl, on this process's own device
+        self.mjx_model, self._data_template = legged.put_mjx(self.mj_model, config)
         m = self.mj_model
 
         def body(name):
@@ -214,7 +221,6 @@ class AliengoEnv(Env):
         self.episode_steps = int(round(config.episode_length_s / config.dt))
         self.command_resample_steps = int(round(config.command_resample_s / config.dt))
         self.R_task_max = R_TASK_MAX
-        self._data_template = mjx.put_data(m, mujoco.MjData(m), device=jax.local_devices()[0])
         self._noise_scales = legged.noise_scales(config.obs_noise)
 
     # ----------------------------------------------------------------- Brax Env properties

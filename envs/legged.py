@@ -30,6 +30,17 @@ BOX_CORNER_SIGNS = np.array(
 
 # ------------------------------------------------------------------------------ model
 
+# MJX implementations (config.impl): "jax", MJX written in JAX (any device, the default), and
+# "warp", MuJoCo Warp's kernels called from JAX (NVIDIA GPUs; it also runs on CPU, slowly).
+# Warp needs warp-lang (requirements-warp.txt); mujoco-mjx ships MuJoCo Warp itself.
+IMPLS = ("jax", "warp")
+# MuJoCo Warp's buffer sizes for both robots: only the four feet collide, with the floor's
+# height field; Warp keeps at most 4 contacts per foot-hfield pair (1 on flat ground, up to
+# 6.25 per robot measured on rough terrain), each pyramidal condim-3 contact is 4 constraint
+# rows, and each of the 12 limited joints adds at most 1 row.
+WARP_CONTACTS_PER_ENV = 4 * 4
+WARP_NJMAX = 4 * WARP_CONTACTS_PER_ENV + 12
+
 
 def load_scene(scene_xml: str, heightfield: terrain.HeightField, sim_dt: float) -> mujoco.MjModel:
     """A scene whose floor hfield ("terrain", geom "floor") is sized and filled from
@@ -45,6 +56,31 @@ def load_scene(scene_xml: str, heightfield: terrain.HeightField, sim_dt: float) 
     floor.pos = [0.0, 0.0, z_offset]
     spec.option.timestep = sim_dt
     return spec.compile()
+
+
+def put_mjx(m: mujoco.MjModel, config):
+    """(MJX model, data template) of `m` for config.impl, on this process's own device (MJX's
+    default, jax.devices()[0], is process 0's under jax.distributed, which other processes
+    cannot read).
+
+    MuJoCo Warp allocates its buffers up front: constraint rows per environment
+    (config.njmax) and one contact buffer shared by all the environments of a vmapped call
+    (config.naconmax in all; contacts past it are dropped with a warning)."""
+    device = jax.local_devices()[0]
+    model = mjx.put_model(m, impl=config.impl, device=device)
+    if config.impl == "jax":
+        return model, mjx.put_data(m, mujoco.MjData(m), device=device, impl="jax")
+    from mujoco.mjx.third_party import mujoco_warp  # needs warp-lang
+
+    # Warp prints a line whenever the solver uses all its iterations, which the 4 Newton
+    # iterations (8 line-search) of these models do on most steps, by design, as MJX in JAX
+    # does silently; the warnings about buffer overflows stay on.
+    quiet = mujoco_warp.OverflowType.ITERATIONS | mujoco_warp.OverflowType.LS_ITERATIONS
+    opt_warp = model.opt._impl
+    opt = model.opt.replace(_impl=opt_warp.replace(warn_overflow=opt_warp.warn_overflow & ~quiet))
+    data = mjx.put_data(m, mujoco.MjData(m), device=device, impl="warp",
+                        naconmax=config.naconmax, njmax=config.njmax)
+    return model.replace(opt=opt), data
 
 
 def joint_tables(m: mujoco.MjModel, joint_names, soft_limit: float) -> dict:
@@ -75,6 +111,11 @@ def privileged_slice(layout, name: str) -> slice:
 
 def validate_common(config) -> None:
     """The checks both env configs need, naming the field."""
+    if config.impl not in IMPLS:
+        raise ValueError(f"impl: unknown MJX implementation {config.impl!r}; choose one of {IMPLS}")
+    for name in ("naconmax", "njmax"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"{name}: must be >= 1, got {getattr(config, name)}")
     for name in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"):
         lo, hi = getattr(config, name)
         if lo > hi:

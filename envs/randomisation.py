@@ -117,9 +117,12 @@ def pyramidal_impratio(friction: jnp.ndarray) -> jnp.ndarray:
 
 
 def apply_to_model(model, params: dict, floor_geom_id: int):
-    """The MJX model with this episode's floor friction and restitution, and the impratio
-    that keeps that friction's pyramidal contacts stiff."""
+    """The MJX model (JAX or Warp) with this episode's floor friction and restitution, and the
+    impratio that keeps that friction's pyramidal contacts stiff."""
     friction = model.geom_friction.at[floor_geom_id, 0].set(params["friction"])
     solref = model.geom_solref.at[floor_geom_id].set(restitution_to_solref(params["restitution"]))
-    opt = model.opt.replace(impratio=pyramidal_impratio(params["friction"]))
+    impratio = pyramidal_impratio(params["friction"])
+    opt = model.opt.replace(impratio=impratio)
+    if model.impl.value == "warp":  # MuJoCo Warp ignores opt.impratio and reads 1 / sqrt(impratio)
+        opt = opt.replace(_impl=opt._impl.replace(impratio_invsqrt=jax.lax.rsqrt(impratio)))
     return model.replace(geom_friction=friction, geom_solref=solref, opt=opt)
