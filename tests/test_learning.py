@@ -14,8 +14,9 @@ import hinf_ppo_aliengo as hp
 @pytest.mark.slow
 def test_ppo_without_disturber_learns_to_track_on_flat_ground(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    hp.main(hp.Args(disturber="none", hinf_loss=False, num_envs=64, rollout_length=50,
-                    iterations=200, save_every=200, log_every=20, run_name="learning"))
+    hp.main(hp.Args(disturber="none", hinf_loss=False, terrain="flat", num_envs=64,
+                    rollout_length=48, iterations=200, save_every=200, log_every=20,
+                    run_name="learning"))
     with open(os.path.join("runs", "learning", "metrics.jsonl")) as f:
         log = [json.loads(line) for line in f]
     task = np.array([r["task_reward"] for r in log])
