@@ -22,16 +22,22 @@ from tests.conftest import JittedEnv
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def test_observation_from_mjdata_matches_the_training_env(nominal):
-    env = nominal.env
-    state = nominal.reset(jax.random.PRNGKey(4))
-    action = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, 12), jnp.float32)
-    for _ in range(5):  # a moving, tilted robot, not the spawn pose
-        state = nominal.step(state, action)
-    data = mujoco.MjData(env.mj_model)
+def moved_to_mjdata(jitted, key: int, seed: int):
+    """(env state, action, MjData of that state): five steps of one random action from a reset,
+    a moving, tilted robot rather than the spawn pose."""
+    state = jitted.reset(jax.random.PRNGKey(key))
+    action = jnp.asarray(np.random.default_rng(seed).uniform(-1, 1, 12), jnp.float32)
+    for _ in range(5):
+        state = jitted.step(state, action)
+    data = mujoco.MjData(jitted.env.mj_model)
     data.qpos[:] = np.asarray(state.pipeline_state.qpos)
     data.qvel[:] = np.asarray(state.pipeline_state.qvel)
-    mujoco.mj_kinematics(env.mj_model, data)
+    mujoco.mj_kinematics(jitted.env.mj_model, data)
+    return state, action, data
+
+
+def test_observation_from_mjdata_matches_the_training_env(nominal):
+    state, action, data = moved_to_mjdata(nominal, key=4, seed=0)
     frame = sim2sim.proprio_frame(data, np.asarray(state.info["command"]), np.asarray(action),
                                   aliengo.DEFAULT_JOINT_POS)
     newest = np.asarray(state.obs["state"])[-45:]  # the env's newest frame (noise off)
@@ -48,14 +54,7 @@ def biped():
 
 def test_biped_observation_and_bookkeeping_from_mjdata_match_the_training_env(biped):
     env = biped.env
-    state = biped.reset(jax.random.PRNGKey(3))
-    action = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, 12), jnp.float32)
-    for _ in range(5):  # a moving, tilted robot, not the spawn pose
-        state = biped.step(state, action)
-    data = mujoco.MjData(env.mj_model)
-    data.qpos[:] = np.asarray(state.pipeline_state.qpos)
-    data.qvel[:] = np.asarray(state.pipeline_state.qvel)
-    mujoco.mj_kinematics(env.mj_model, data)
+    state, action, data = moved_to_mjdata(biped, key=3, seed=1)
     command = np.asarray(state.info["command"])
     frame = sim2sim.proprio_frame(data, command, np.asarray(action), a1_biped.DEFAULT_JOINT_POS)
     np.testing.assert_allclose(frame, np.asarray(state.obs["state"])[-45:], atol=1e-5)
