@@ -26,7 +26,7 @@ import argparse
 import json
 import os
 import resource
-import statistics
+from statistics import median
 import subprocess
 import sys
 import time
@@ -50,13 +50,12 @@ def measure_env(num_envs: int, rollout_length: int, iterations: int, terrain: st
     return {"first_iteration_s": compile_s + seconds, "iteration_s": seconds}
 
 
-def measure_script(num_envs: int, rollout_length: int, iterations: int, terrain: str,
-                   variant: str) -> dict:
-    import jax
-
+def build_ours(num_envs: int, rollout_length: int, terrain: str, disturber: str = "learned",
+               hinf_loss: bool = True):
+    """hinf_ppo_aliengo.py's pieces at the benchmark's sizes, on one device: (args, batched
+    env, networks, optimiser, disturber optimiser, initial train state, its sharding)."""
     import hinf_ppo_aliengo as hp
 
-    disturber, hinf_loss = {"ours": ("learned", True), "plain": ("none", False)}[variant]
     args = hp.validate(hp.Args(num_envs=num_envs, rollout_length=rollout_length,
                                num_minibatches=NUM_MINIBATCHES, update_epochs=UPDATE_EPOCHS,
                                terrain=terrain, disturber=disturber, hinf_loss=hinf_loss,
@@ -64,17 +63,42 @@ def measure_script(num_envs: int, rollout_length: int, iterations: int, terrain:
     _, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
     ts, sharding = hp.init_train_state(args, batched_env, networks, optimiser,
                                        disturber_optimiser, hp.make_mesh(args))
+    return args, batched_env, networks, optimiser, disturber_optimiser, ts, sharding
+
+
+def median_seconds(fn, iterations: int) -> float:
+    """Median wall time of `iterations` calls of fn, each waited for."""
+    import jax
+
+    times = []
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return median(times)
+
+
+def measure_script(num_envs: int, rollout_length: int, iterations: int, terrain: str,
+                   variant: str) -> dict:
+    import jax
+
+    import hinf_ppo_aliengo as hp
+
+    disturber, hinf_loss = {"ours": ("learned", True), "plain": ("none", False)}[variant]
+    args, batched_env, networks, optimiser, disturber_optimiser, ts, sharding = build_ours(
+        num_envs, rollout_length, terrain, disturber, hinf_loss)
     train_step = hp.make_train_step(args, batched_env, networks, optimiser,
                                     disturber_optimiser, sharding)
     t0 = time.perf_counter()
     ts, _ = jax.block_until_ready(train_step(ts))
     first_s = time.perf_counter() - t0
-    times = []
-    for _ in range(iterations):
-        t0 = time.perf_counter()
-        ts, _ = jax.block_until_ready(train_step(ts))
-        times.append(time.perf_counter() - t0)
-    return {"first_iteration_s": first_s, "iteration_s": statistics.median(times)}
+
+    def step():  # the state is donated: each call continues from the last one's
+        nonlocal ts
+        ts, _ = train_step(ts)
+        return ts
+
+    return {"first_iteration_s": first_s, "iteration_s": median_seconds(step, iterations)}
 
 
 def measure_brax(num_envs: int, rollout_length: int, iterations: int, terrain: str) -> dict:
@@ -92,26 +116,15 @@ def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terra
 
     import hinf_ppo_aliengo as hp
 
-    args = hp.validate(hp.Args(num_envs=num_envs, rollout_length=rollout_length,
-                               num_minibatches=NUM_MINIBATCHES, update_epochs=UPDATE_EPOCHS,
-                               terrain=terrain, num_devices=1, run_name="benchmark"))
-    _, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
-    ts, _ = hp.init_train_state(args, batched_env, networks, optimiser, disturber_optimiser,
-                                hp.make_mesh(args))
+    args, batched_env, networks, optimiser, disturber_optimiser, ts, _ = build_ours(
+        num_envs, rollout_length, terrain)
     rollout = jax.jit(lambda ts: hp.rollout(args, batched_env, networks, ts)[:2])
     update = jax.jit(lambda ts, tr: hp.update(args, networks, optimiser, disturber_optimiser,
                                               ts, tr)[0])
     ts, transitions = jax.block_until_ready(rollout(ts))
     jax.block_until_ready(update(ts, transitions))
-    out = {}
-    for name, fn in (("rollout_s", lambda: rollout(ts)), ("update_s", lambda: update(ts, transitions))):
-        times = []
-        for _ in range(iterations):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(time.perf_counter() - t0)
-        out[name] = statistics.median(times)
-    return out
+    return {"rollout_s": median_seconds(lambda: rollout(ts), iterations),
+            "update_s": median_seconds(lambda: update(ts, transitions), iterations)}
 
 
 def child(kind: str, num_envs: int, rollout_length: int, iterations: int, terrain: str):
@@ -149,10 +162,6 @@ def run_child(kind: str, num_envs: int, args) -> dict:
     return json.loads(lines[-1][len("RESULT "):])
 
 
-def median(values):
-    return statistics.median(values)
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-envs", type=int, nargs="+", default=[128, 512])
@@ -177,7 +186,8 @@ def main():
              f"{args.repeats} repeats, median of {args.iterations} timed iterations each", ""]
     print(lines[0], flush=True)
     if args.breakdown:
-        lines += ["| envs | rollout (s) | update (s) | update share |", "| ---: | ---: | ---: | ---: |"]
+        lines += ["| envs | rollout (s) | update (s) | update share |",
+                  "| ---: | ---: | ---: | ---: |"]
         for n in args.num_envs:
             rounds = [run_child("breakdown", n, args) for _ in range(args.repeats)]
             r, u = median([x["rollout_s"] for x in rounds]), median([x["update_s"] for x in rounds])
