@@ -198,7 +198,7 @@ def validate(args: Args) -> Args:
         except ImportError:
             raise UserError("--impl warp: needs warp-lang "
                             "(pip install -r requirements-warp.txt)") from None
-        if args.terrain == "curriculum":  # BatchedEnv.step indexes every leaf of the fresh states
+        if args.terrain == "curriculum":  # select_fresh indexes every leaf of the fresh states
             raise UserError("--impl warp: does not run with --terrain curriculum yet (Warp's "
                             "contact buffer has no env axis); choose flat or one tile type")
     if args.run_name is None:
@@ -236,7 +236,8 @@ def tree_where(mask, on_true, on_false):
 
 
 class BatchedEnv:
-    """num_envs copies of the env stepped together, each reset when its episode ends.
+    """num_envs copies of the env stepped together; the rollout restarts each where its
+    episode ends.
 
     Resetting every environment at every step (and selecting) would cost about as much as
     a physics step; instead fresh reset states are drawn once per rollout and swapped in where
@@ -269,18 +270,20 @@ class BatchedEnv:
         keys = jax.random.split(k_reset, levels.shape)  # (3, N) keys
         return jax.vmap(jax.vmap(self.env.reset_on_tile))(keys, levels, columns)
 
-    def step(self, state, action, force, fresh):
-        """Returns (state to continue from, the finished step's state before any reset).
-
-        force: (num_envs, 3) N, world frame; the env clips its norm to its max_force.
-        """
+    def step(self, state, action, force):
+        """The finished step's state, before any reset. force: (num_envs, 3) N, world frame;
+        the env clips its norm to its max_force."""
         state = state.replace(info={**state.info, "disturbance": force})
-        finished = jax.vmap(self.env.step)(state, action)
-        if self.env.curriculum:  # where each finished episode sends its robot
-            pick = jax.vmap(self.env.curriculum_move)(finished) + 1  # (num_envs,) into fresh
-            fresh = jax.tree.map(lambda x: x[pick, jnp.arange(self.num_envs)], fresh)
-        continuing = tree_where(finished.done > 0, fresh, finished)
-        return continuing, finished
+        return jax.vmap(self.env.step)(state, action)
+
+    def select_fresh(self, finished, fresh):
+        """Of the fresh draws, the one each environment restarts from if its episode ended:
+        with the curriculum, the draw on the level that episode earned. fresh: any pytree with
+        the draws' leading axes (the states, and the rollout's values of them)."""
+        if not self.env.curriculum:
+            return fresh
+        pick = jax.vmap(self.env.curriculum_move)(finished) + 1  # (num_envs,) into the draws
+        return jax.tree.map(lambda x: x[pick, jnp.arange(self.num_envs)], fresh)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -453,8 +456,20 @@ def rollout(args, batched_env, networks, ts: TrainState):
     rng, reset_rng = jax.random.split(ts.rng)
     fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
 
+    def values_of(privileged_obs):
+        """(V_old, V_cost_old) of raw privileged observations (V_cost 0 without H-inf loss)."""
+        privileged_n = ts.privileged_stats.normalise(privileged_obs)
+        value = critic.apply(ts.params["critic"], privileged_n)
+        if not args.hinf_loss:
+            return value, jnp.zeros_like(value)
+        return value, cost_critic.apply(ts.params["cost_critic"], privileged_n)
+
+    # Each state's values are computed once: V(s_t+1) of a step is V(s_t) of the next one, or,
+    # where the episode ended, the fresh draw's, computed here for all draws.
+    fresh_values = values_of(fresh.obs["privileged_state"])
+
     def step(carry, _):
-        env_state, episode_return, episode_length, rng = carry
+        env_state, (value, cost_value), episode_return, episode_length, rng = carry
         rng, k_action, k_force = jax.random.split(rng, 3)
         obs_n = ts.obs_stats.normalise(env_state.obs["state"])
         privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
@@ -463,18 +478,14 @@ def rollout(args, batched_env, networks, ts: TrainState):
         force, d_sample, d_log_prob = disturbance_force(
             args, disturber_net, ts.disturber_params, privileged_n, ts.iteration, k_force)
 
-        next_state, finished = batched_env.step(env_state, action, force, fresh)
-
-        # Values of s_t and s_t+1 (the finished step's own state, before any reset).
-        final_privileged_n = ts.privileged_stats.normalise(finished.obs["privileged_state"])
+        finished = batched_env.step(env_state, action, force)  # s_t+1, before any reset
+        final_values = values_of(finished.obs["privileged_state"])
         alive = 1.0 - finished.info["fell"]  # a fall is terminal; a time-out bootstraps
-        value = critic.apply(ts.params["critic"], privileged_n)
-        next_value = critic.apply(ts.params["critic"], final_privileged_n) * alive
-        if args.hinf_loss:
-            cost_value = cost_critic.apply(ts.params["cost_critic"], privileged_n)
-            next_cost_value = cost_critic.apply(ts.params["cost_critic"], final_privileged_n) * alive
-        else:
-            cost_value = next_cost_value = jnp.zeros_like(value)
+        next_value, next_cost_value = final_values[0] * alive, final_values[1] * alive
+        # continue from s_t+1, or from a fresh draw where the episode ended
+        restart = batched_env.select_fresh(finished, (fresh, fresh_values))
+        next_state, next_values = tree_where(finished.done > 0, restart,
+                                             (finished, final_values))
 
         transition = Transition(
             obs=env_state.obs["state"],
@@ -500,10 +511,11 @@ def rollout(args, batched_env, networks, ts: TrainState):
                  finished.info["task_reward"], finished.metrics)
         episode_return = episode_return * (1.0 - finished.done)
         episode_length = episode_length * (1.0 - finished.done)
-        return (next_state, episode_return, episode_length, rng), (transition, ended)
+        return (next_state, next_values, episode_return, episode_length, rng), (transition, ended)
 
-    carry = (ts.env_state, ts.episode_return, ts.episode_length, rng)
-    (env_state, episode_return, episode_length, rng), (transitions, ended) = jax.lax.scan(
+    carry = (ts.env_state, values_of(ts.env_state.obs["privileged_state"]), ts.episode_return,
+             ts.episode_length, rng)
+    (env_state, _, episode_return, episode_length, rng), (transitions, ended) = jax.lax.scan(
         step, carry, None, length=args.rollout_length)
     ts = ts.replace(env_state=env_state, episode_return=episode_return,
                     episode_length=episode_length, rng=rng)

@@ -7,13 +7,16 @@ import os
 import signal
 import subprocess
 import sys
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from brax.envs.base import State
 
+import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,6 +65,101 @@ def test_gae_matches_a_python_loop_with_falls_and_time_outs():
     np.testing.assert_allclose(
         np.asarray(cost_adv), gae_reference(rewards**2, values, next_values, dones, 0.9, 0.95),
         rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------- rollout
+
+
+class WalkEnv:
+    """Physics-free stand-in for the rollout: x moves by the action's first entry; an
+    episode lasts 3 steps from a random start step and ends as a fall where x > 0 (else a
+    time-out). The privileged observation [x, step, level] follows from the last one and the
+    action, so the successor of every step is known. With the curriculum, a robot goes up a
+    level where x > 0.5 and down where x < -0.5; reset draws start at x = level / 10."""
+
+    action_size = 2
+    observation_size = {"state": (2,), "privileged_state": (3,)}
+    terrain_map = types.SimpleNamespace(num_levels=5)
+
+    def __init__(self, curriculum):
+        self.curriculum = curriculum
+
+    def state_at(self, x, step, level):
+        info = {"episode_step": step, "terrain_level": level, "terrain_column": jnp.int32(0),
+                "disturbance": jnp.zeros(3), "fell": jnp.float32(0.0),
+                "cost": jnp.float32(0.0), "task_reward": jnp.float32(0.0),
+                "stood_up": jnp.float32(0.0)}  # the biped script logs it
+        obs = {"state": jnp.stack([x, step]), "privileged_state": jnp.stack([x, step, level])}
+        return State(pipeline_state=x, obs=obs, reward=jnp.float32(0.0),
+                     done=jnp.float32(0.0), metrics={}, info=info)
+
+    def reset_on_tile(self, rng, level, column):
+        start = jax.random.randint(rng, (), 0, 3).astype(jnp.float32)
+        return self.state_at(level / 10.0, start, jnp.asarray(level, jnp.float32))
+
+    def reset(self, rng):
+        return self.reset_on_tile(rng, jax.random.randint(rng, (), 0, 5), 0)
+
+    def step(self, state, action):
+        x = state.pipeline_state + action[0]
+        step = state.info["episode_step"] + 1.0
+        new = self.state_at(x, step, state.info["terrain_level"])
+        done = (step >= 3.0).astype(jnp.float32)
+        info = {**new.info, "fell": done * (x > 0.0), "cost": jnp.abs(x)}
+        return new.replace(reward=x, done=done, info=info)
+
+    def curriculum_move(self, state):
+        x = state.pipeline_state
+        return jnp.where(x > 0.5, 1, jnp.where(x < -0.5, -1, 0))
+
+
+@pytest.mark.parametrize("script, curriculum",
+                         [(hp, False), (hp, True), (hp_biped, False)],
+                         ids=["aliengo-flat", "aliengo-curriculum", "a1-biped"])
+def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, curriculum):
+    """V(s_t+1) of each step is reused as the next step's V(s_t), and where an episode ends
+    the fresh draw's values are used: every stored V and V_cost must still equal the critics
+    of the stored state, and next values those of the step's own successor (0 after a fall).
+    Both training scripts (the biped's has no curriculum)."""
+    env = WalkEnv(curriculum)
+    args = script.Args(num_envs=6, rollout_length=9, actor_hidden=(8,), critic_hidden=(8,),
+                       init_action_std=1.0, num_devices=1)
+    batched = script.BatchedEnv(env, args.num_envs)
+    networks = script.make_networks(args, env)
+    optimiser = script.make_optimiser(1.0)(learning_rate=1e-3)
+    ts, _ = script.init_train_state(args, batched, networks, optimiser, optimiser,
+                                    script.make_mesh(args))
+    ts = ts.replace(privileged_stats=ts.privileged_stats.update(  # a non-trivial normaliser
+        jax.random.normal(jax.random.PRNGKey(3), (2, 6, 3)) * 2.0 + 1.0))
+    _, tr, _ = jax.jit(lambda ts: script.rollout(args, batched, networks, ts))(ts)
+
+    def critics(privileged_obs):
+        privileged_n = ts.privileged_stats.normalise(privileged_obs)
+        return (networks[1].apply(ts.params["critic"], privileged_n),
+                networks[2].apply(ts.params["cost_critic"], privileged_n))
+
+    done, fell = np.asarray(tr.done), np.asarray(tr.reward > 0) * np.asarray(tr.done)
+    assert 0 < fell.sum() < done.sum()  # falls and time-outs both occur
+    value, cost_value = critics(tr.privileged_obs)
+    np.testing.assert_allclose(tr.value, value, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(tr.cost_value, cost_value, rtol=1e-5, atol=1e-6)
+    successor = tr.privileged_obs + jnp.stack(
+        [tr.action[..., 0], jnp.ones_like(tr.reward), jnp.zeros_like(tr.reward)], axis=-1)
+    next_value, next_cost_value = critics(successor)
+    np.testing.assert_allclose(tr.next_value, next_value * (1 - fell), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(tr.next_cost_value, next_cost_value * (1 - fell), rtol=1e-5,
+                               atol=1e-6)
+    # a step after an episode end starts from a fresh draw (step count and x jump)
+    restarted = done[:-1] > 0
+    assert np.all(np.asarray(tr.privileged_obs[1:, :, 1])[restarted] < 3.0)
+    if curriculum:  # the draw on the level the episode earned (from the rollout's first level)
+        x_end = np.asarray(successor[:-1, :, 0])[restarted]
+        level_start = np.broadcast_to(np.asarray(tr.privileged_obs[0, :, 2]), restarted.shape)
+        level_next = np.asarray(tr.privileged_obs[1:, :, 2])[restarted]
+        move = np.where(x_end > 0.5, 1, np.where(x_end < -0.5, -1, 0))
+        expected = np.maximum(level_start[restarted] + move, 0)
+        on_map = expected < 5  # clearing the top level sends a robot to a random level
+        np.testing.assert_array_equal(level_next[on_map], expected[on_map])
 
 
 # ------------------------------------------------------------------------------- H-infinity

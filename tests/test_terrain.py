@@ -337,7 +337,8 @@ def test_batched_env_restarts_each_robot_on_the_level_its_episode_earned():
     speeds = jnp.array([1.5, 0.1, 1.0, 2.0])
     action = jnp.stack([speeds, jnp.zeros(4)], axis=1)
     for _ in range(3):
-        state, finished = batched.step(state, action, jnp.zeros((4, 3)), fresh)
+        finished = batched.step(state, action, jnp.zeros((4, 3)))
+        state = hp.tree_where(finished.done > 0, batched.select_fresh(finished, fresh), finished)
     np.testing.assert_array_equal(finished.done, 1.0)
     np.testing.assert_array_equal(state.info["terrain_level"][:3], [1, 4, 5])
     assert int(state.info["terrain_level"][3]) == int(fresh.info["terrain_level"][2, 3])
