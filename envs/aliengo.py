@@ -92,8 +92,8 @@ PRIVILEGED_LAYOUT = (
     ("motor_strength", 12),  # factor - 1
     ("base_height", 1),  # m above the ground under the base
     ("foot_contacts", 4),  # 1.0 where a foot touches the ground
-    # base z - ground z - base_height_target at terrain.HEIGHT_SAMPLE_POINTS (yaw frame),
-    # clipped to +-1 m: 0 everywhere for a robot standing on flat ground
+    # ground z under the base - ground z at terrain.HEIGHT_SAMPLE_POINTS (yaw frame),
+    # clipped to +-1 m: 0 everywhere on flat ground, positive where the ground is lower
     ("height_samples", len(terrain.HEIGHT_SAMPLE_POINTS)),
 )
 
@@ -274,12 +274,15 @@ class AliengoEnv(Env):
         return legged.proprio_frame(kin, command, last_action, self.default_joint_pos)
 
     def _height_samples(self, data, rot) -> jnp.ndarray:
-        """(187,) base height over the ground at the sample grid, less the target height;
+        """(187,) the ground under the base less the ground at each sample point: the
+        terrain's shape only (the base height has its own entry). With legged_gym's base z -
+        ground z instead, every sample on flat ground is a copy of the base height, and 187
+        copies of one input slowed PPO's learning here (README, "Does it learn?").
         rot (3, 3) is the base's rotation (kinematics already has it)."""
         base = data.qpos[:3]
         yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
         ground = self.ground_height(terrain.height_sample_points(base[:2], yaw))
-        return jnp.clip(base[2] - ground - self.config.base_height_target, -1.0, 1.0)
+        return jnp.clip(self.ground_height(base[:2]) - ground, -1.0, 1.0)
 
     def _privileged(self, proprio, kin, force, params, data) -> jnp.ndarray:
         """Critic/disturber observation (PRIVILEGED_LAYOUT): the clean frame plus what only

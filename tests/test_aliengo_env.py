@@ -67,6 +67,10 @@ def test_horizontal_force_accelerates_an_airborne_robot_at_f_over_m(nominal):
     # and the privileged observation shows the force (N x 0.01, world frame)
     shown = np.asarray(state.obs["privileged_state"][privileged_slice("disturbance")])
     np.testing.assert_allclose(shown, [1.0, 0.0, 0.0], atol=1e-6)
+    # the base is high above flat ground: its height entry says so, the terrain samples are 0
+    privileged = state.obs["privileged_state"]
+    assert float(privileged[privileged_slice("base_height")][0]) > 1.5
+    np.testing.assert_array_equal(np.asarray(privileged[privileged_slice("height_samples")]), 0.0)
 
 
 def test_force_above_the_maximum_is_clipped_keeping_its_direction(nominal):

@@ -236,16 +236,22 @@ def test_a_robot_spawned_on_every_tile_stands_for_two_seconds(curriculum_env, ev
     feet = state.pipeline_state.geom_xpos[:, env.foot_geom_ids]  # (n, 4, 3)
     clearance = feet[..., 2] - jax.vmap(env.ground_height)(feet[..., :2]) - env.foot_radius
     np.testing.assert_allclose(clearance.min(axis=1), 0.005, atol=1e-4)
-    # the height samples show the tile's shape: base z - ground z - target
+    # the height samples show the tile's shape: ground under the base - ground at the sample
     samples = np.asarray(state.obs["privileged_state"][:, privileged_slice("height_samples")])
     assert samples.shape == (n, 187)
     stairs = tmap.column_types.index("stairs_down")
     on_stairs = 9 * tmap.num_columns + stairs  # level 9: 0.212 m steps, 1.45 m up
-    base_z = float(state.pipeline_state.qpos[on_stairs, 2])
     # the 1.6 x 1.0 m grid (any yaw) fits on the 3 m platform, 8 steps above the tile's edge
-    np.testing.assert_allclose(samples[on_stairs], base_z - origins[on_stairs, 2]
-                               - env.config.base_height_target, atol=1e-4)
+    np.testing.assert_allclose(samples[on_stairs], 0.0, atol=1e-4)
     assert float(origins[on_stairs, 2]) == pytest.approx(8 * (0.05 + 0.18 * 0.9), abs=1e-5)
+    # moved 2.5 m along +x onto a level-9 slope_down face (gradient 0.4 x 0.9, falling
+    # outwards), facing +x: a sample dx ahead sees the ground 0.36 dx lower
+    on_slope = 9 * tmap.num_columns + tmap.column_types.index("slope_down")
+    data = jax.tree.map(lambda x: x[on_slope], state.pipeline_state)
+    data = data.replace(qpos=data.qpos.at[:2].set(origins[on_slope, :2] + jnp.array([2.5, 0.0])))
+    on_face = env._height_samples(data, jnp.eye(3))
+    np.testing.assert_allclose(on_face, 0.36 * terrain.HEIGHT_SAMPLE_POINTS[:, 0], atol=1e-3)
+    assert float(jnp.max(on_face)) == pytest.approx(0.36 * 0.8, abs=1e-3)
 
     def stand(state, _):
         state = jax.vmap(env.step)(state, jnp.zeros((n, 12)))
