@@ -191,8 +191,9 @@ def validate(args: Args) -> Args:
                  "disturber_init_std", "episode_length_s"):
         if not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
-    if args.impl not in ("jax", "warp"):
-        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; choose jax or warp")
+    if args.impl not in legged.IMPLS:  # (the module is imported below Args)
+        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; "
+                        f"choose {' or '.join(legged.IMPLS)}")
     if args.impl == "warp":
         try:
             import warp  # noqa: F401

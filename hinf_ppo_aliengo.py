@@ -190,8 +190,9 @@ def validate(args: Args) -> Args:
                         f"choose one of {', '.join(terrain.TERRAIN_NAMES)}")
     if not 0.0 <= args.terrain_difficulty <= 1.0:
         raise UserError(f"--terrain-difficulty: must be in [0, 1], got {args.terrain_difficulty}")
-    if args.impl not in ("jax", "warp"):
-        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; choose jax or warp")
+    if args.impl not in legged.IMPLS:  # (the module is imported below Args)
+        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; "
+                        f"choose {' or '.join(legged.IMPLS)}")
     if args.impl == "warp":
         try:
             import warp  # noqa: F401
