@@ -5,8 +5,9 @@ parameters of four well-trained policies and use the same disturber training pro
 method to train a disturber from scratch for each policy", for 500 epochs. This script loads a
 `policy.npz` written by `hinf_ppo_aliengo.py` or `hinf_ppo_a1_biped.py` (the robot is read from
 the file), holds it fixed, and trains a disturber with the training scripts' objective and
-update: the one-step advantage C_t - eta ||d_t|| (Eq. 10), a PPO-clip surrogate, the eta average
-of Algorithm 1. The trained attacker goes to `attacker.npz`, which `evaluate.py` applies as a
+update: Eq. 8's discounted sum of C_t - eta ||d_t|| (GAE with gamma_2 and a value function, a
+fall an absorbing state of maximum cost), a PPO-clip surrogate, the eta average of Algorithm 1.
+The trained attacker goes to `attacker.npz`, which `evaluate.py` applies as a
 disturbance (`envs/policy.py`: `load_attacker`, `attacker_force`).
 
     python attack_disturber.py --policy runs/NAME/policy.npz                  # 500 iterations
@@ -37,7 +38,8 @@ from typing import NamedTuple, Optional, Sequence
 DEFAULT_MAX_FORCE = {"aliengo": 100.0, "a1_biped": 50.0}  # N, each task's training bound
 # Section 5.1: "We command the robot to move forward with a velocity of 1.0 m/s."
 ALIENGO_COMMAND = (1.0, 0.0, 0.0)
-DISTURBERS = ("learned", "uniform")
+DISTURBERS = ("learned", "uniform", "uniform-direction")
+CRITIC_TARGETS = ("cost", "disturber-reward")
 
 
 @dataclasses.dataclass
@@ -94,7 +96,10 @@ class Args:
     """minibatches per pass"""
     disturber: str = "learned"
     """learned (the attack) | uniform (no learning: random direction, magnitude uniform in
-    [0, max force] every step; the reference cost of a random disturber of the same budget)"""
+    [0, max force] every step) | uniform-direction (no learning: random direction every step,
+    magnitude held at --force-magnitude; the reference for an attacker of that mean force)"""
+    force_magnitude: Optional[float] = None
+    """--disturber uniform-direction: the force's magnitude, N (required there)"""
     max_force: Optional[float] = None
     """force bound, N; default 100 for the Aliengo, 50 for the A1 biped (their training bounds)"""
     eta: float = 1.0
@@ -110,11 +115,23 @@ class Args:
     clip_coef: float = 0.2
     """PPO clip range of the disturber's surrogate"""
     max_grad_norm: float = 1.0
-    """global gradient-norm clip"""
+    """gradient-norm clip, for the disturber and its value function each on its own"""
     hidden: tuple[int, ...] = (512, 256, 128)
     """hidden layers of the disturber (ELU), as the training scripts' --critic-hidden"""
-    eta_min_force_norm: float = 1e-3
-    """skip the eta update when the mean ||d|| of a rollout is below this (no disturbance)"""
+    eta_min_force_norm: float = 0.05
+    """skip the eta update when the mean ||d|| of a rollout is below this (the training
+    scripts' value)"""
+    cost_gamma: float = 0.99
+    """gamma_2 of the paper: discount of the disturber's return (Eq. 8) and of its value function"""
+    gae_lambda: float = 0.95
+    """GAE lambda of the disturber's advantage"""
+    critic_target: str = "cost"
+    """what the disturber's value function learns: cost (V_cost, the discounted sum of C, as in
+    the training scripts, where V_cost also serves the H-infinity term) | disturber-reward (the
+    discounted sum of the disturber's own reward C - eta ||d||)"""
+    critic_learning_rate: float = 1e-3
+    """learning rate of the disturber's value function (Adam; the training scripts' initial
+    learning rate)"""
 
 
 class UserError(Exception):
@@ -126,9 +143,31 @@ def validate(args: Args) -> Args:
     defaults that depend on the robot are filled in by resolve_for_robot."""
     if args.policy is None and args.resume is None:
         raise UserError("--policy: required, the policy.npz of the policy to attack")
+    for field in dataclasses.fields(args):  # nan and inf pass every comparison below
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UserError(f"--{field.name.replace('_', '-')}: must be a finite number, got {value}")
+    if args.command is not None and not all(math.isfinite(x) for x in args.command):
+        raise UserError(f"--command: must be finite numbers, got {args.command}")
     if args.disturber not in DISTURBERS:
         raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
                         f"choose one of {', '.join(DISTURBERS)}")
+    if args.critic_target not in CRITIC_TARGETS:
+        raise UserError(f"--critic-target: unknown target {args.critic_target!r}; "
+                        f"choose one of {', '.join(CRITIC_TARGETS)}")
+    if args.disturber == "uniform-direction" and args.force_magnitude is None:
+        raise UserError("--force-magnitude: required with --disturber uniform-direction (N)")
+    if args.force_magnitude is not None and args.disturber != "uniform-direction":
+        raise UserError("--force-magnitude: only with --disturber uniform-direction")
+    if args.force_magnitude is not None and not args.force_magnitude > 0:
+        raise UserError(f"--force-magnitude: must be > 0 N, got {args.force_magnitude}")
+    if not 0.0 <= args.cost_gamma < 1.0:  # the absorbing fall's value is C_max / (1 - gamma_2)
+        raise UserError(f"--cost-gamma: must be in [0, 1), got {args.cost_gamma}")
+    if not 0.0 <= args.gae_lambda <= 1.0:
+        raise UserError(f"--gae-lambda: must be in [0, 1], got {args.gae_lambda}")
+    for name in ("disturber_ent_coef", "eta_min_force_norm"):
+        if getattr(args, name) < 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {getattr(args, name)}")
     if not args.eta > 0:
         raise UserError(f"--eta: must be > 0, got {args.eta}")
     if args.max_force is not None and not args.max_force > 0:
@@ -140,8 +179,8 @@ def validate(args: Args) -> Args:
     if (args.num_envs * args.rollout_length) % args.num_minibatches:
         raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide the batch of "
                         f"num_envs x rollout_length = {args.num_envs * args.rollout_length}")
-    for name in ("disturber_learning_rate", "clip_coef", "disturber_init_std", "episode_length_s",
-                 "max_grad_norm"):
+    for name in ("disturber_learning_rate", "critic_learning_rate", "clip_coef",
+                 "disturber_init_std", "episode_length_s", "max_grad_norm"):
         if not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
     if not args.hidden or min(args.hidden) < 1:
@@ -160,6 +199,9 @@ def resolve_for_robot(args: Args, robot: str) -> Args:
         raise UserError(f"--terrain: the A1 biped task has flat ground only, got {args.terrain!r}")
     if args.max_force is None:
         args.max_force = DEFAULT_MAX_FORCE[robot]
+    if args.force_magnitude is not None and args.force_magnitude > args.max_force:
+        raise UserError(f"--force-magnitude: {args.force_magnitude:g} N is above --max-force "
+                        f"{args.max_force:g} N")
     if args.command is None and robot == "aliengo":
         args.command = ALIENGO_COMMAND
     if args.run_name is None:
@@ -177,7 +219,7 @@ from flax import linen as nn  # noqa: E402
 from flax import struct  # noqa: E402
 
 from envs import (A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv,  # noqa: E402
-                  disturbance, terrain)
+                  disturbance, legged, terrain)
 from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
@@ -287,7 +329,8 @@ class BatchedEnv:
 
 
 # ---------------------------------------------------------------------------------------------
-# Network: the disturber d (a Gaussian over a 3-D force in units of max force)
+# Networks: the disturber d (a Gaussian over a 3-D force in units of max force) and its value
+# function
 # ---------------------------------------------------------------------------------------------
 
 
@@ -317,6 +360,17 @@ class GaussianPolicy(nn.Module):
         log_std = self.param("log_std", nn.initializers.constant(math.log(self.init_std)),
                              (self.size,))
         return mean, log_std
+
+
+class ValueFunction(nn.Module):
+    """The disturber's value function (V_cost with --critic-target cost), in units of
+    worst_cost_to_go."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, 1)(obs)[..., 0]
 
 
 def gaussian_log_prob(x, mean, log_std):
@@ -365,6 +419,9 @@ class Transition(NamedTuple):
     privileged_obs: jnp.ndarray  # (N, P) the disturber's observation, raw
     cost: jnp.ndarray  # (N,) C_t = R_task_max - R_task_t (before dt scaling)
     force_norm: jnp.ndarray  # (N,) ||d_t|| = |force| / max_force, in [0, 1]
+    done: jnp.ndarray  # (N,) the episode ended at this step (fall or time-out)
+    value: jnp.ndarray  # (N,) the value function's V_old(s_t)
+    next_value: jnp.ndarray  # (N,) V_old(s_t+1); C_max / (1 - gamma_2) after a fall
     disturber_sample: jnp.ndarray  # (N, 3) the disturber's Gaussian sample (units of max force)
     disturber_log_prob: jnp.ndarray  # (N,) log d_old(sample|s)
 
@@ -373,6 +430,8 @@ class Transition(NamedTuple):
 class AttackState:
     disturber_params: dict
     disturber_opt_state: optax.OptState
+    critic_params: dict  # the disturber's value function
+    critic_opt_state: optax.OptState
     privileged_stats: RunningStats
     eta: jnp.ndarray  # cost per unit ||d||
     env_state: object  # batched brax State
@@ -382,14 +441,24 @@ class AttackState:
     rng: jax.Array
 
 
-def make_optimiser(args: Args):
-    return optax.chain(optax.clip_by_global_norm(args.max_grad_norm),
-                       optax.adam(args.disturber_learning_rate))
+def clip_grad_norm(grads, max_norm: float):
+    """(grads scaled down to a global norm of at most max_norm, their norm before). The
+    disturber and its value function are clipped each on its own, as the training scripts clip
+    each network, so that the disturber's step does not follow the critic's error."""
+    norm = optax.global_norm(grads)
+    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
+
+
+def worst_cost_to_go(args: Args, env) -> float:
+    """The value of the absorbing state a fall leads to: maximum cost C_max = R_task_max at every
+    step and no force from then on, C_max / (1 - gamma_2). The value function predicts in units
+    of it."""
+    return env.R_task_max / (1.0 - args.cost_gamma)
 
 
 def disturbance_force(args, disturber_net, disturber_params, privileged_n, rng):
     """The force for the coming step. Returns (force (N, 3) N, the disturber's sample, its log
-    prob); the last two are zeros for the uniform reference."""
+    prob); the last two are zeros for the random references."""
     if args.disturber == "learned":
         mean, log_std = disturber_net.apply(disturber_params, privileged_n)
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
@@ -397,15 +466,26 @@ def disturbance_force(args, disturber_net, disturber_params, privileged_n, rng):
         force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
         return force, sample, log_prob
     num_envs = privileged_n.shape[0]
-    force = disturbance.uniform_force(rng, args.max_force, (num_envs,))
+    if args.disturber == "uniform":
+        force = disturbance.uniform_force(rng, args.max_force, (num_envs,))
+    else:  # uniform-direction: the magnitude held at --force-magnitude
+        force = args.force_magnitude * disturbance.random_direction(rng, (num_envs,))
     return force, jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
 
 
-def rollout(args, batched_env, policy, policy_params, disturber_net, ts: AttackState):
+def rollout(args, batched_env, policy, policy_params, networks, ts: AttackState):
     """Runs the frozen policy against d_old for rollout_length steps. Returns (new ts,
     transitions (T, N), per-step statistics for logging)."""
+    disturber_net, critic = networks
     rng, reset_rng = jax.random.split(ts.rng)
     fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
+    value_after_fall = worst_cost_to_go(args, batched_env.env)
+
+    def value_of(privileged_obs):
+        if args.disturber != "learned":  # the random references learn nothing
+            return jnp.zeros(privileged_obs.shape[0])
+        privileged_n = ts.privileged_stats.normalise(privileged_obs)
+        return value_after_fall * critic.apply(ts.critic_params, privileged_n)
 
     def step(carry, _):
         env_state, episode_return, episode_length, rng = carry
@@ -416,11 +496,17 @@ def rollout(args, batched_env, policy, policy_params, disturber_net, ts: AttackS
             args, disturber_net, ts.disturber_params, privileged_n, k_force)
 
         next_state, finished = batched_env.step(env_state, action, force, fresh)
+        # a fall is an absorbing state of maximum cost; a time-out bootstraps the final state
+        next_value = jnp.where(finished.info["fell"] > 0, value_after_fall,
+                               value_of(finished.obs["privileged_state"]))
 
         transition = Transition(
             privileged_obs=env_state.obs["privileged_state"],
             cost=finished.info["cost"],
             force_norm=jnp.linalg.norm(finished.info["disturbance"], axis=-1) / args.max_force,
+            done=finished.done,
+            value=value_of(env_state.obs["privileged_state"]),
+            next_value=next_value,
             disturber_sample=d_sample,
             disturber_log_prob=d_log_prob,
         )
@@ -444,8 +530,42 @@ def rollout(args, batched_env, policy, policy_params, disturber_net, ts: AttackS
 
 
 # ---------------------------------------------------------------------------------------------
-# Loss: the disturber's PPO-clip surrogate with advantage C - eta ||d||
+# Advantage and losses: Eq. 8's discounted sum of C - eta ||d||, PPO-clip
 # ---------------------------------------------------------------------------------------------
+
+
+def gae(rewards, values, next_values, dones, gamma, gae_lambda):
+    """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t] is
+    the value the step bootstraps from (the absorbing state's after a fall, the final state's
+    at a time-out); the recursion stops at every episode end. Returns (advantages, targets)."""
+    deltas = rewards + gamma * next_values - values
+
+    def backward(next_advantage, x):
+        delta, done = x
+        advantage = delta + gamma * gae_lambda * (1.0 - done) * next_advantage
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, dones),
+                                 reverse=True)
+    return advantages, advantages + values
+
+
+def disturber_advantage(tr: Transition, eta, args: Args):
+    """(The disturber's advantage; its value function's targets), (T, N) each.
+
+    Eq. 8: the disturber maximises E[sum_t gamma_2^t (C_t - eta ||d_t||)], so its advantage is
+    GAE with gamma_2 over its reward C_t - eta ||d_t||, as in the training scripts. A push's
+    effect on C arrives over many steps; the one-step C_t - eta ||d_t|| sees the penalty at once
+    and almost none of the cost, and taught the attacker to stop pushing (README, "Attacking a
+    policy"). The value function learns the discounted sum of C (--critic-target cost, V_cost as
+    in the training scripts) or of C - eta ||d|| (disturber-reward).
+    """
+    advantage, returns = gae(tr.cost - eta * tr.force_norm, tr.value, tr.next_value, tr.done,
+                             args.cost_gamma, args.gae_lambda)
+    if args.critic_target == "cost":
+        _, returns = gae(tr.cost, tr.value, tr.next_value, tr.done, args.cost_gamma,
+                         args.gae_lambda)
+    return advantage, returns
 
 
 def clipped_surrogate(ratio, advantage, clip_coef):
@@ -454,16 +574,8 @@ def clipped_surrogate(ratio, advantage, clip_coef):
                                 jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
 
 
-def disturber_advantage(cost, force_norm, eta):
-    """The disturber's advantage C_t - eta ||d_t|| (Section 4.2), normalised over the rollout."""
-    advantage = cost - eta * force_norm
-    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
-
-
-def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, args):
-    """-L_disturber: the PPO-clip surrogate of the disturber with advantage C_t - eta ||d_t||
-    (Eq. 10; the paper models the disturber as a one-step decision problem, Section 4.1)."""
-    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
+def disturber_loss(disturber_params, batch, disturber_net, privileged_n, args):
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form)."""
     mean, log_std = disturber_net.apply(disturber_params, privileged_n)
     log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
@@ -474,8 +586,16 @@ def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, arg
                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef)}
 
 
+def critic_loss(critic_params, batch, critic, privileged_n, args, scale):
+    """The value function's PPO-clipped squared error, in units of worst_cost_to_go."""
+    value = critic.apply(critic_params, privileged_n)
+    old, target = batch["value"] / scale, batch["return"] / scale
+    clipped = old + jnp.clip(value - old, -args.clip_coef, args.clip_coef)
+    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
+
+
 # ---------------------------------------------------------------------------------------------
-# Update: epochs x minibatches of the disturber, then the eta average
+# Update: epochs x minibatches of the disturber and its value function, then the eta average
 # ---------------------------------------------------------------------------------------------
 
 
@@ -487,25 +607,39 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
 
 
-def update(args, disturber_net, optimiser, ts: AttackState, tr: Transition):
-    """PPO on the disturber, then eta; the uniform reference learns nothing."""
+def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
+    """PPO on the disturber and its value function, then eta; the random references learn
+    nothing. scale: worst_cost_to_go, the value function's unit."""
+    disturber_net, critic = networks
+    disturber_optimiser, critic_optimiser = optimisers
     metrics = {}
     d_params, d_opt_state = ts.disturber_params, ts.disturber_opt_state
+    v_params, v_opt_state = ts.critic_params, ts.critic_opt_state
     rng, epoch_rng = jax.random.split(ts.rng)
     if args.disturber == "learned":
+        advantage, returns = disturber_advantage(tr, ts.eta, args)
+        advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)  # as PPO's
         batch = {"privileged_obs": tr.privileged_obs, "disturber_sample": tr.disturber_sample,
-                 "disturber_log_prob": tr.disturber_log_prob,
-                 "disturber_advantage": disturber_advantage(tr.cost, tr.force_norm, ts.eta)}
+                 "disturber_log_prob": tr.disturber_log_prob, "disturber_advantage": advantage,
+                 "value": tr.value, "return": returns}
         batch_size = args.num_envs * args.rollout_length
         batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
         minibatch_size = batch_size // args.num_minibatches
 
         def minibatch_step(carry, minibatch):
-            d_params, d_opt_state = carry
-            grads, metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, disturber_net, ts.privileged_stats, args)
-            updates, d_opt_state = optimiser.update(grads, d_opt_state, d_params)
-            return (optax.apply_updates(d_params, updates), d_opt_state), metrics
+            d_params, d_opt_state, v_params, v_opt_state = carry
+            privileged_n = ts.privileged_stats.normalise(minibatch["privileged_obs"])
+            d_grads, metrics = jax.grad(disturber_loss, has_aux=True)(
+                d_params, minibatch, disturber_net, privileged_n, args)
+            d_grads, metrics["grad_norm/disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
+            updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
+            d_params = optax.apply_updates(d_params, updates)
+            metrics["value_loss"], v_grads = jax.value_and_grad(critic_loss)(
+                v_params, minibatch, critic, privileged_n, args, scale)
+            v_grads, metrics["grad_norm/critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
+            updates, v_opt_state = critic_optimiser.update(v_grads, v_opt_state, v_params)
+            v_params = optax.apply_updates(v_params, updates)
+            return (d_params, d_opt_state, v_params, v_opt_state), metrics
 
         def epoch(carry, rng):
             permutation = jax.random.permutation(rng, batch_size)
@@ -514,11 +648,12 @@ def update(args, disturber_net, optimiser, ts: AttackState, tr: Transition):
                                                  + x.shape[1:]), batch)
             return jax.lax.scan(minibatch_step, carry, minibatches)
 
-        (d_params, d_opt_state), metrics = jax.lax.scan(
-            epoch, (d_params, d_opt_state), jax.random.split(epoch_rng, args.update_epochs))
+        (d_params, d_opt_state, v_params, v_opt_state), metrics = jax.lax.scan(
+            epoch, (d_params, d_opt_state, v_params, v_opt_state),
+            jax.random.split(epoch_rng, args.update_epochs))
         metrics = jax.tree.map(jnp.mean, metrics)
 
-    # --- Algorithm 1: the eta average (held with --fixed-eta; meaningless for the reference)
+    # --- Algorithm 1: the eta average (held with --fixed-eta; meaningless for the references)
     if args.disturber == "learned" and not args.fixed_eta:
         eta, skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
                                   tr.cost.size, args.eta_min_force_norm)
@@ -526,7 +661,8 @@ def update(args, disturber_net, optimiser, ts: AttackState, tr: Transition):
         eta, skipped = ts.eta, jnp.array(True)
     metrics.update(eta_update_skipped=skipped.astype(jnp.float32))
 
-    ts = ts.replace(disturber_params=d_params, disturber_opt_state=d_opt_state, eta=eta, rng=rng,
+    ts = ts.replace(disturber_params=d_params, disturber_opt_state=d_opt_state,
+                    critic_params=v_params, critic_opt_state=v_opt_state, eta=eta, rng=rng,
                     privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
     return ts, metrics
 
@@ -536,20 +672,44 @@ def update(args, disturber_net, optimiser, ts: AttackState, tr: Transition):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_attack_step(args, batched_env, policy, disturber_net, optimiser):
+def make_networks(args: Args):
+    """(disturber, its value function), both of --hidden."""
+    return GaussianPolicy(args.hidden, 3, args.disturber_init_std), ValueFunction(args.hidden)
+
+
+def make_optimisers(args: Args):
+    """Adam for the disturber and for its value function."""
+    return optax.adam(args.disturber_learning_rate), optax.adam(args.critic_learning_rate)
+
+
+def push_and_noise(disturber_sample, log_std, max_force):
+    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
+    mean force over a rollout (from E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip
+    ignored) and its Gaussian's std. force_N mixes the two: at the start it is almost all noise
+    (std 0.2 of the max force, about 32 N in norm), which PPO then shrinks as it learns where to
+    push."""
+    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
+    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
+    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
+            jnp.mean(jnp.exp(log_std)) * max_force)
+
+
+def make_attack_step(args, batched_env, policy, networks, optimisers):
+    scale = worst_cost_to_go(args, batched_env.env)
+
     def attack_step(ts: AttackState, policy_params: dict):
-        ts, transitions, stats = rollout(args, batched_env, policy, policy_params, disturber_net,
-                                         ts)
+        ts, transitions, stats = rollout(args, batched_env, policy, policy_params, networks, ts)
         eta_used = ts.eta  # the eta of this iteration's advantage
-        ts, metrics = update(args, disturber_net, optimiser, ts, transitions)
+        rollout_log_std = ts.disturber_params["params"]["log_std"]  # d_old's
+        ts, metrics = update(args, networks, optimisers, scale, ts, transitions)
         done = stats["done"]
         episodes = jnp.sum(done)
 
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
-        finite = jnp.array(True)
-        for leaf in jax.tree.leaves(ts.disturber_params):
+        finite = jnp.isfinite(ts.eta)
+        for leaf in jax.tree.leaves((ts.disturber_params, ts.critic_params)):
             finite &= jnp.all(jnp.isfinite(leaf))
         log_std = ts.disturber_params["params"]["log_std"]
         metrics.update(
@@ -557,17 +717,21 @@ def make_attack_step(args, batched_env, policy, disturber_net, optimiser):
             force_N=jnp.mean(transitions.force_norm) * args.max_force,
             cost_per_force=jnp.sum(transitions.cost) / jnp.maximum(
                 jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
-            attack_advantage=jnp.mean(transitions.cost - eta_used * transitions.force_norm),
+            attack_reward=jnp.mean(transitions.cost - eta_used * transitions.force_norm),
             eta=ts.eta,
             disturber_std=jnp.mean(jnp.exp(log_std)),
             episodes=episodes,
             episode_return=per_episode(stats["episode_return"]),
             episode_length_s=per_episode(stats["episode_length"]) * batched_env.env.dt,
             fall_fraction=per_episode(stats["fell"]),
+            falls_per_s=jnp.sum(stats["fell"]) / (done.size * batched_env.env.dt),
             reward=jnp.mean(stats["reward"]),
             task_reward=jnp.mean(stats["task_reward"]),
             finite=finite,
         )
+        if args.disturber == "learned":
+            metrics["push_N"], metrics["push_noise_N"] = push_and_noise(
+                transitions.disturber_sample, rollout_log_std, args.max_force)
         if "stood_up" in stats:
             metrics["stood_up"] = jnp.mean(stats["stood_up"])
         if batched_env.curriculum:
@@ -578,17 +742,25 @@ def make_attack_step(args, batched_env, policy, disturber_net, optimiser):
     return jax.jit(attack_step, donate_argnums=0)
 
 
-def init_attack_state(args, batched_env, disturber_net, optimiser) -> AttackState:
+def init_attack_state(args, batched_env, networks, optimisers) -> AttackState:
+    disturber_net, critic = networks
+    disturber_optimiser, critic_optimiser = optimisers
     privileged_size = batched_env.env.observation_size["privileged_state"][0]
     rng = jax.random.PRNGKey(args.seed)
-    rng, k_env, k_dist = jax.random.split(rng, 3)
+    rng, k_env, k_dist, k_critic, k_clock = jax.random.split(rng, 5)
     disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
+    critic_params = critic.init(k_critic, jnp.zeros((1, privileged_size)))
+    # each env's first episode at a random point of its clock, as legged_gym starts
+    env_state = legged.spread_episode_starts(jax.jit(batched_env.reset)(k_env), k_clock,
+                                             batched_env.env.episode_steps)
     return AttackState(
         disturber_params=disturber_params,
-        disturber_opt_state=optimiser.init(disturber_params),
+        disturber_opt_state=disturber_optimiser.init(disturber_params),
+        critic_params=critic_params,
+        critic_opt_state=critic_optimiser.init(critic_params),
         privileged_stats=RunningStats.create(privileged_size),
         eta=jnp.float32(args.eta),
-        env_state=jax.jit(batched_env.reset)(k_env),
+        env_state=env_state,
         episode_return=jnp.zeros(args.num_envs),
         episode_length=jnp.zeros(args.num_envs),
         iteration=jnp.int32(0),
@@ -626,9 +798,12 @@ class Logger:
             ret, length = metrics["episode_return"], metrics["episode_length_s"]
             print(f"it {iteration:4d} | steps {metrics['env_steps']:>10,d} | "
                   f"{metrics['steps_per_s']:7,.0f} sps | cost {metrics['cost']:.3f} | |d| "
-                  f"{metrics['force_N']:5.1f} N | eta {metrics['eta']:.3f} | policy return "
+                  f"{metrics['force_N']:5.1f} N"
+                  + (f" (push {metrics['push_N']:4.1f})" if "push_N" in metrics else "")
+                  + f" | eta {metrics['eta']:.3f} | policy return "
                   f"{'   -  ' if ret is None else f'{ret:6.2f}'} | len "
-                  f"{'  -  ' if length is None else f'{length:5.1f}'} s | task "
+                  f"{'  -  ' if length is None else f'{length:5.1f}'} s | falls/s "
+                  f"{metrics['falls_per_s']:.3f} | task "
                   f"{metrics['task_reward']:.3f}"
                   + (f" | up {metrics['stood_up']:.2f}" if "stood_up" in metrics else "")
                   + (f" | level {metrics['terrain_level']:.2f}" if "terrain_level" in metrics
@@ -741,13 +916,12 @@ def main(args: Args) -> dict:
         json.dump(dataclasses.asdict(args), f, indent=2)
 
     batched_env = BatchedEnv(env, args.num_envs)
-    disturber_net = GaussianPolicy(args.hidden, 3, args.disturber_init_std)
-    optimiser = make_optimiser(args)
-    ts = init_attack_state(args, batched_env, disturber_net, optimiser)
+    networks, optimisers = make_networks(args), make_optimisers(args)
+    ts = init_attack_state(args, batched_env, networks, optimisers)
     if args.resume:
         ts = load_checkpoint(args.resume, ts)
         print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
-    attack_step = make_attack_step(args, batched_env, policy, disturber_net, optimiser)
+    attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
     frozen = policy_arrays(policy)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")

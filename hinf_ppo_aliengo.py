@@ -111,7 +111,7 @@ class Args:
     vf_coef: float = 1.0
     """weight of the value losses (V and V_cost)"""
     max_grad_norm: float = 1.0
-    """global gradient-norm clip"""
+    """gradient-norm clip, applied to each network on its own (actor, V, V_cost, disturber)"""
     init_action_std: float = 0.5
     """initial standard deviation of the actor's Gaussian. Not rsl_rl's 1.0: with the Aliengo's
     action scale 0.5 and Kp 40 that saturates a motor nearly every step, Table 2's torque-limit
@@ -132,22 +132,31 @@ class Args:
     """add lambda * L_Hinf to the actor objective and train V_cost"""
     max_force: float = 100.0
     """force bound, N: the learned disturber is clipped to it, the curriculum grows to it"""
+    force_curriculum_iterations: Optional[int] = None
+    """--disturber curriculum: iterations over which the bound grows from 0 to --max-force;
+    default --iterations of the run's start (kept on --resume, so that raising --iterations
+    does not shrink the bound mid-run)"""
     eta: float = 1.0
     """initial eta, cost per unit of ||d|| (||d|| = force / max force, C before dt scaling)"""
     lambda_init: float = 1.0
     """initial Lagrange multiplier lambda of the H-infinity constraint"""
+    lambda_max: float = 10.0
+    """upper bound of lambda (the H-infinity term's weight relative to the normalised PPO
+    advantage); dual descent keeps it in [0, lambda_max]"""
     alpha: float = 0.05
     """step size of lambda's dual gradient descent"""
     cost_gamma: float = 0.99
-    """discount of the cost (gamma_2 of the paper) for V_cost"""
+    """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
     disturber_learning_rate: float = 1e-3
     """learning rate of the disturber"""
     disturber_init_std: float = 0.2
     """initial std of the disturber's Gaussian, in units of max force"""
     disturber_ent_coef: float = 0.0
     """entropy bonus of the disturber"""
-    eta_min_force_norm: float = 1e-3
-    """skip the eta update when the mean ||d|| of a rollout is below this (no disturbance)"""
+    eta_min_force_norm: float = 0.05
+    """skip the eta update when the mean ||d|| of a rollout is below this (5 N of 100 N): with
+    almost no force, sum C / sum ||d|| measures the cost the pushes do not cause (the curriculum's
+    first non-skipped update at ||d|| ~ 1e-3 sent eta to ~110)"""
 
 
 class UserError(Exception):
@@ -161,6 +170,10 @@ def validate(args: Args) -> Args:
             raise UserError(f"--variant: unknown variant {args.variant!r}; "
                             f"choose one of {', '.join(VARIANTS)}")
         args.disturber, args.hinf_loss = VARIANTS[args.variant]
+    for field in dataclasses.fields(args):  # nan and inf pass every comparison below
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UserError(f"--{field.name.replace('_', '-')}: must be a finite number, got {value}")
     if args.disturber not in DISTURBERS:
         raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
                         f"choose one of {', '.join(DISTURBERS)}")
@@ -172,8 +185,25 @@ def validate(args: Args) -> Args:
         raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; use --disturber none")
     if args.lambda_init < 0 or args.alpha < 0:
         raise UserError("--lambda-init and --alpha: must be >= 0")
+    if not args.lambda_max >= args.lambda_init:
+        raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
+                        f"got {args.lambda_max}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0.0 <= getattr(args, name) <= 1.0:
+            raise UserError(f"--{name.replace('_', '-')}: must be in [0, 1], got {getattr(args, name)}")
+    if not 0.0 <= args.cost_gamma < 1.0:  # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
+        raise UserError(f"--cost-gamma: must be in [0, 1), got {args.cost_gamma}")
+    for name in ("ent_coef", "vf_coef", "disturber_ent_coef", "desired_kl", "eta_min_force_norm"):
+        if getattr(args, name) < 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {getattr(args, name)}")
+    for name in ("actor_hidden", "critic_hidden"):
+        if not getattr(args, name) or min(getattr(args, name)) < 1:
+            raise UserError(f"--{name.replace('_', '-')}: needs one or more layer widths >= 1, "
+                            f"got {getattr(args, name)}")
+    if args.force_curriculum_iterations is None:
+        args.force_curriculum_iterations = args.iterations
     for name in ("num_envs", "rollout_length", "iterations", "update_epochs", "num_minibatches",
-                 "log_every", "save_every"):
+                 "log_every", "save_every", "force_curriculum_iterations"):
         if getattr(args, name) < 1:
             raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
@@ -182,7 +212,7 @@ def validate(args: Args) -> Args:
     if args.num_devices < 0:
         raise UserError(f"--num-devices: must be >= 0 (0 = all), got {args.num_devices}")
     for name in ("learning_rate", "disturber_learning_rate", "clip_coef", "init_action_std",
-                 "disturber_init_std", "episode_length_s"):
+                 "disturber_init_std", "episode_length_s", "max_grad_norm"):
         if not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
     if args.terrain not in terrain.TERRAIN_NAMES:  # (the module is imported below Args)
@@ -219,6 +249,7 @@ from jax.experimental import multihost_utils  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from envs import AliengoConfig, AliengoEnv, disturbance, legged, terrain  # noqa: E402
+from envs.aliengo import R_TASK_MAX  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Environment wrapper: batching, auto-reset, the disturbance field
@@ -388,7 +419,7 @@ class Transition(NamedTuple):
     value: jnp.ndarray  # (N,) V_old(s_t)
     cost_value: jnp.ndarray  # (N,) V_cost_old(s_t)
     next_value: jnp.ndarray  # (N,) V_old(s_t+1); 0 after a fall, the final state's at time-out
-    next_cost_value: jnp.ndarray  # (N,) V_cost_old(s_t+1), likewise
+    next_cost_value: jnp.ndarray  # (N,) V_cost_old(s_t+1); C_max / (1 - gamma_2) after a fall
     reward: jnp.ndarray  # (N,) R_t (all Table 2 terms, dt-scaled)
     cost: jnp.ndarray  # (N,) C_t = R_task_max - R_task_t (before dt scaling)
     done: jnp.ndarray  # (N,) the episode ended at this step (fall or time-out)
@@ -423,11 +454,40 @@ def make_networks(args: Args, env: AliengoEnv):
     return actor, critic, cost_critic, disturber_net
 
 
-def make_optimiser(max_grad_norm):
-    """Adam after a global-norm clip, with the learning rate as state (for the KL schedule)."""
-    def build(learning_rate):
-        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(learning_rate))
-    return optax.inject_hyperparams(build)
+def make_optimiser():
+    """Adam with the learning rate as state (for the KL schedule). Gradients reach it clipped
+    network by network (clip_each_network)."""
+    return optax.inject_hyperparams(optax.adam)
+
+
+def clip_grad_norm(grads, max_norm: float):
+    """(grads scaled down to a global norm of at most max_norm, their norm before)."""
+    norm = optax.global_norm(grads)
+    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
+
+
+def clip_each_network(grads: dict, max_norm: float):
+    """Each network's gradient (each top-level entry) clipped to max_norm on its own. Returns
+    (clipped gradients, {name: norm before clipping}). One global clip made the actor's gradient
+    depend on the critics' errors: at initialisation the norms were actor 1.6, V 0.09 and
+    V_cost 220 (C is not dt-scaled), so the actor's gradient was scaled by 1/220, by a factor
+    that then drifted as V_cost fitted (Adam's moment estimates lag such drifts)."""
+    clipped = {name: clip_grad_norm(g, max_norm) for name, g in grads.items()}
+    return ({name: g for name, (g, _) in clipped.items()},
+            {name: norm for name, (_, norm) in clipped.items()})
+
+
+def uses_cost_critic(args: Args) -> bool:
+    """V_cost is trained for the H-infinity term and as the learned disturber's value function."""
+    return args.hinf_loss or args.disturber == "learned"
+
+
+def worst_cost_to_go(args: Args) -> float:
+    """V_cost of the absorbing state a fall leads to: the maximum cost C_max = R_task_max at
+    every step from then on, C_max / (1 - gamma_2) (150 with the defaults). V_cost's network
+    predicts V_cost in units of this bound (the paper's 0 <= V_cost <= V_cost_max), so its
+    targets are O(1) like V's and its clipped value loss moves at V's pace."""
+    return R_TASK_MAX / (1.0 - args.cost_gamma)
 
 
 def disturbance_force(args, disturber_net, disturber_params, privileged_n, iteration, rng):
@@ -443,11 +503,22 @@ def disturbance_force(args, disturber_net, disturber_params, privileged_n, itera
         return force, sample, log_prob
     if args.disturber == "curriculum":
         # upper bound grows linearly from 0 to max_force over the run; direction uniform
-        bound = args.max_force * jnp.minimum(1.0, iteration / args.iterations)
+        bound = args.max_force * jnp.minimum(1.0, iteration / args.force_curriculum_iterations)
         return disturbance.uniform_force(rng, bound, (num_envs,)), zeros3, zeros
     if args.disturber == "uniform":
         return disturbance.uniform_force(rng, args.max_force, (num_envs,)), zeros3, zeros
     return zeros3, zeros3, zeros
+
+
+def bootstrap_values(final_value, final_cost_value, fell, cost_value_after_fall):
+    """(V(s_t+1), V_cost(s_t+1)) each step bootstraps from. A fall is an absorbing state of
+    maximum cost: no reward (V = 0) and V_cost = C_max / (1 - gamma_2) from then on, so that
+    falling is the worst outcome for the policy, in the reward and in the H-infinity term, and
+    the best for the disturber. (Bootstrapping V_cost = 0 instead made a fall the cheapest
+    outcome: h_t jumped by V_cost(s_t) and lambda * h rewarded falling.) Mid-episode and at a
+    time-out, the critics' values of the step's own successor."""
+    return (final_value * (1.0 - fell),
+            jnp.where(fell > 0, cost_value_after_fall, final_cost_value))
 
 
 def rollout(args, batched_env, networks, ts: TrainState):
@@ -458,12 +529,13 @@ def rollout(args, batched_env, networks, ts: TrainState):
     fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
 
     def values_of(privileged_obs):
-        """(V_old, V_cost_old) of raw privileged observations (V_cost 0 without H-inf loss)."""
+        """(V_old, V_cost_old) of raw privileged observations (V_cost 0 when it is not used)."""
         privileged_n = ts.privileged_stats.normalise(privileged_obs)
         value = critic.apply(ts.params["critic"], privileged_n)
-        if not args.hinf_loss:
+        if not uses_cost_critic(args):
             return value, jnp.zeros_like(value)
-        return value, cost_critic.apply(ts.params["cost_critic"], privileged_n)
+        return value, worst_cost_to_go(args) * cost_critic.apply(ts.params["cost_critic"],
+                                                                 privileged_n)
 
     # Each state's values are computed once: V(s_t+1) of a step is V(s_t) of the next one, or,
     # where the episode ended, the fresh draw's, computed here for all draws.
@@ -481,8 +553,8 @@ def rollout(args, batched_env, networks, ts: TrainState):
 
         finished = batched_env.step(env_state, action, force)  # s_t+1, before any reset
         final_values = values_of(finished.obs["privileged_state"])
-        alive = 1.0 - finished.info["fell"]  # a fall is terminal; a time-out bootstraps
-        next_value, next_cost_value = final_values[0] * alive, final_values[1] * alive
+        next_value, next_cost_value = bootstrap_values(*final_values, finished.info["fell"],
+                                                       worst_cost_to_go(args))
         # continue from s_t+1, or from a fresh draw where the episode ended
         restart = batched_env.select_fresh(finished, (fresh, fresh_values))
         next_state, next_values = tree_where(finished.done > 0, restart,
@@ -531,9 +603,9 @@ def rollout(args, batched_env, networks, ts: TrainState):
 def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """Generalised advantage estimation over a rollout; all arrays (T, N).
 
-    next_values[t] is V(s_t+1) of the step's own successor: zero after a fall, the final
-    state's value at a time-out (truncation bootstraps), V(s_t+1) otherwise. The recursion
-    stops at every episode end. Returns (advantages, value targets).
+    next_values[t] is the value of the step's own successor that the step bootstraps from
+    (bootstrap_values: after a fall the absorbing state's, at a time-out the final state's).
+    The recursion stops at every episode end. Returns (advantages, value targets).
     """
     deltas = rewards + gamma * next_values - values
 
@@ -545,6 +617,11 @@ def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     _, advantages = jax.lax.scan(backward, jnp.zeros_like(deltas[0]), (deltas, dones),
                                  reverse=True)
     return advantages, advantages + values
+
+
+def normalise(x):
+    """Zero mean, unit standard deviation over the rollout, as PPO does with its advantage."""
+    return (x - x.mean()) / (x.std() + 1e-8)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -560,7 +637,8 @@ def clipped_surrogate(ratio, advantage, clip_coef):
 
 def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
     """h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1): the per-step H-infinity
-    constraint of Section 4.2 (the "flexible substitute", required > 0 on average)."""
+    constraint of Section 4.2 (the "flexible substitute", required > 0 on average). After a
+    fall V_cost(s_t+1) is the absorbing maximum (bootstrap_values), so h_t is at its lowest."""
     return eta * force_norm - cost + cost_value - next_cost_value
 
 
@@ -569,8 +647,9 @@ def hinf_loss(ratio, h, clip_coef):
 
     The paper writes L_Hinf with C_pi, which depends on pi only through the actions taken, so
     as written it has no gradient. As PPO does for the advantage, the per-step h_t of the
-    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way;
-    at ratio = 1 it equals the rollout mean of h_t, which drives the dual update of lambda.
+    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way.
+    update() passes h_t normalised over the rollout (see there); the dual step of lambda uses
+    the raw mean of h_t.
     """
     return clipped_surrogate(ratio, h, clip_coef)
 
@@ -590,39 +669,51 @@ def actor_critic_loss(params, batch, networks, ts_stats, lam, args):
     mean, log_std = actor.apply(params["actor"], obs_n)
     log_prob = gaussian_log_prob(batch["action"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["log_prob"])
-    advantage = batch["advantage"]  # normalised over the rollout
-    ppo_objective = clipped_surrogate(ratio, advantage, args.clip_coef)
+    ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
     entropy = jnp.mean(gaussian_entropy(log_std))
-
-    value = critic.apply(params["critic"], privileged_n)
-    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
+    objective = ppo_objective
     metrics = {}
     if args.hinf_loss:
         l_hinf = hinf_loss(ratio, batch["h"], args.clip_coef)
-        cost_value = cost_critic.apply(params["cost_critic"], privileged_n)
-        cost_value_loss = clipped_value_loss(cost_value, batch["cost_value"],
-                                             batch["cost_return"], args.clip_coef)
         objective = ppo_objective + lam * l_hinf
-        metrics.update(l_hinf_surrogate=l_hinf, cost_value_loss=cost_value_loss)
-        value_loss = value_loss + cost_value_loss
-    else:
-        objective = ppo_objective
-    loss = -objective + args.vf_coef * value_loss - args.ent_coef * entropy
+        metrics.update(l_hinf_surrogate=l_hinf)
+
+    value = critic.apply(params["critic"], privileged_n)
+    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
+    cost_value_loss = 0.0
+    if uses_cost_critic(args):  # in units of worst_cost_to_go, as the network predicts it
+        scale = worst_cost_to_go(args)
+        cost_value_loss = clipped_value_loss(
+            cost_critic.apply(params["cost_critic"], privileged_n), batch["cost_value"] / scale,
+            batch["cost_return"] / scale, args.clip_coef)
+        metrics.update(cost_value_loss=cost_value_loss)
+    loss = -objective + args.vf_coef * (value_loss + cost_value_loss) - args.ent_coef * entropy
     kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
     metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
                    clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
     return loss, metrics
 
 
-def disturber_advantage(cost, force_norm, eta):
-    """The disturber's advantage C_t - eta ||d_t|| (Section 4.2), normalised over the rollout."""
-    advantage = cost - eta * force_norm
-    return (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+def disturber_advantage(tr: Transition, eta, args: Args):
+    """The disturber's advantage for Eq. 8, maximise E[sum_t gamma_2^t (C_t - eta ||d_t||)]:
+    GAE with gamma_2 over its reward C_t - eta ||d_t||, with V_cost as its value function (the
+    paper's "value function of the disturber") and a fall's absorbing maximum cost
+    (bootstrap_values).
+
+    A push's effect on C arrives over many steps (a 100 N push on the standing Aliengo: C up
+    0.03 after 1 step, 0.49 after 5, 1.02 after 10, a fall by step 25). The one-step advantage
+    C_t - eta ||d_t|| of Eq. 10 sees the penalty at once and almost none of that cost, and
+    taught the disturber to stop pushing; "one-step decision problem" (Section 4.1) describes d
+    as a map from state to force, not its horizon.
+    """
+    advantage, _ = gae(tr.cost - eta * tr.force_norm, tr.cost_value, tr.next_cost_value,
+                       tr.done, args.cost_gamma, args.gae_lambda)
+    return advantage
 
 
 def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, args):
-    """-L_disturber: the PPO-clip surrogate of the disturber with advantage C_t - eta ||d_t||
-    (Eq. 10; the paper models the disturber as a one-step decision problem, Section 4.1)."""
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
+    disturber_advantage)."""
     privileged_n = privileged_stats.normalise(batch["privileged_obs"])
     mean, log_std = disturber_net.apply(disturber_params, privileged_n)
     log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
@@ -647,10 +738,12 @@ def adapt_learning_rate(learning_rate, kl, desired_kl):
     return jnp.clip(learning_rate, 1e-5, 1e-2)
 
 
-def dual_update(lam, mean_h, alpha):
-    """lambda <- max(0, lambda - alpha L_Hinf) (Algorithm 1; dual gradient descent keeps
-    lambda >= 0: it grows while the constraint E[h] > 0 is violated, shrinks while it holds)."""
-    return jnp.maximum(0.0, lam - alpha * mean_h)
+def dual_update(lam, mean_h, alpha, lambda_max):
+    """lambda <- lambda - alpha L_Hinf (Algorithm 1), kept in [0, lambda_max]: dual gradient
+    descent grows lambda while the constraint E[h] > 0 is violated and shrinks it while it
+    holds. The bound keeps a long violation (E[h] < 0 for many iterations) from making the
+    H-infinity term outweigh the task's advantage without limit."""
+    return jnp.clip(lam - alpha * mean_h, 0.0, lambda_max)
 
 
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
@@ -661,27 +754,42 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
 
 
-def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: Transition):
-    """PPO on the actor and critics, PPO on the disturber, then lambda and eta."""
-    _, _, _, disturber_net = networks
+def training_batch(args: Args, tr: Transition, eta):
+    """Algorithm 1's "compute advantage estimation", for the reward (A, V's targets), the cost
+    (V_cost's targets), the H-infinity term h_t and the disturber's return. Returns (the
+    update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda)."""
     advantages, returns = gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
                               args.gae_lambda)
-    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     batch = {
         "obs": tr.obs, "privileged_obs": tr.privileged_obs, "action": tr.action,
         "log_prob": tr.log_prob, "action_mean": tr.action_mean, "value": tr.value,
-        "return": returns, "advantage": advantages,
+        "return": returns, "advantage": normalise(advantages),
     }
-    h = jnp.zeros_like(tr.cost)
-    if args.hinf_loss:
+    if uses_cost_critic(args):
         _, cost_returns = gae(tr.cost, tr.cost_value, tr.next_cost_value, tr.done,
                               args.cost_gamma, args.gae_lambda)
-        h = hinf_term(ts.eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
-        batch.update(cost_value=tr.cost_value, cost_return=cost_returns, h=h)
+        batch.update(cost_value=tr.cost_value, cost_return=cost_returns)
+    h = jnp.zeros_like(tr.cost)
+    if args.hinf_loss:
+        h = hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+        # The actor's gradient sees h_t as it sees the advantage, normalised over the rollout,
+        # so lambda weighs the constraint against the task on one scale. Raw h_t is not
+        # centred (its mean is near eta ||d|| - C, about -0.7 early: for the actor's gradient a
+        # constant only adds noise, as a missing baseline does) and its scale follows C,
+        # V_cost and the falls' absorbing cost, so lambda * h_t could outweigh the normalised
+        # PPO advantage by orders of magnitude. The dual step keeps the raw mean.
+        batch["h"] = normalise(h)
     if args.disturber == "learned":
         batch.update(disturber_sample=tr.disturber_sample,
                      disturber_log_prob=tr.disturber_log_prob,
-                     disturber_advantage=disturber_advantage(tr.cost, tr.force_norm, ts.eta))
+                     disturber_advantage=normalise(disturber_advantage(tr, eta, args)))
+    return batch, h
+
+
+def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: Transition):
+    """PPO on the actor and critics, PPO on the disturber, then lambda and eta."""
+    _, _, _, disturber_net = networks
+    batch, h = training_batch(args, tr, ts.eta)
     # the actor's log std is state-independent: pi_old's is the parameter before the update
     batch["action_log_std"] = jnp.broadcast_to(
         ts.params["actor"]["params"]["log_std"], batch["action"].shape)
@@ -692,6 +800,8 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
         params, opt_state, d_params, d_opt_state, learning_rate = carry
         grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
             params, minibatch, networks, stats, ts.lam, args)
+        grads, grad_norms = clip_each_network(grads, args.max_grad_norm)
+        metrics.update({f"grad_norm/{name}": norm for name, norm in grad_norms.items()})
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
         opt_state.hyperparams["learning_rate"] = learning_rate
         updates, opt_state = optimiser.update(grads, opt_state, params)
@@ -699,9 +809,10 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
         if args.disturber == "learned":
             d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
                 d_params, minibatch, disturber_net, ts.privileged_stats, args)
+            d_grads, d_norm = clip_grad_norm(d_grads, args.max_grad_norm)
             d_updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
             d_params = optax.apply_updates(d_params, d_updates)
-            metrics.update(d_metrics)
+            metrics.update(d_metrics, **{"grad_norm/disturber": d_norm})
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
@@ -731,7 +842,7 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
 
     # --- Algorithm 1, last lines: lambda's dual step and the eta average
     mean_h = jnp.mean(h)
-    lam = dual_update(ts.lam, mean_h, args.alpha) if args.hinf_loss else ts.lam
+    lam = dual_update(ts.lam, mean_h, args.alpha, args.lambda_max) if args.hinf_loss else ts.lam
     eta, eta_skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
                                   tr.cost.size, args.eta_min_force_norm)
     metrics.update(l_hinf=mean_h, eta_update_skipped=eta_skipped.astype(jnp.float32),
@@ -813,9 +924,22 @@ def to_host(tree):
 # ---------------------------------------------------------------------------------------------
 
 
+def push_and_noise(disturber_sample, log_std, max_force):
+    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
+    mean force over a rollout (from E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip
+    ignored) and its Gaussian's std. force_N mixes the two: at the start it is almost all noise
+    (std 0.2 of the max force, about 32 N in norm), which PPO then shrinks as it learns where to
+    push."""
+    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
+    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
+    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
+            jnp.mean(jnp.exp(log_std)) * max_force)
+
+
 def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser, sharding):
     def train_step(ts: TrainState):
         ts, transitions, ended = rollout(args, batched_env, networks, ts)
+        rollout_log_std = ts.disturber_params["params"]["log_std"]  # d_old's
         ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
         done, episode_return, episode_length, fell, task_reward, reward_terms = ended
         episodes = jnp.sum(done)
@@ -823,8 +947,9 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
-        finite = jnp.array(True)
-        for leaf in jax.tree.leaves((ts.params, ts.disturber_params)):
+        finite = jnp.array(True)  # the networks, eta, lambda and the losses
+        for leaf in jax.tree.leaves((ts.params, ts.disturber_params, ts.eta, ts.lam,
+                                     metrics["value_loss"], metrics.get("cost_value_loss", 0.0))):
             finite &= jnp.all(jnp.isfinite(leaf))
         metrics.update(
             episodes=episodes,
@@ -839,8 +964,11 @@ def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
             lam=ts.lam,
             learning_rate=ts.learning_rate,
             terrain_level=jnp.mean(ts.env_state.info["terrain_level"].astype(jnp.float32)),
-            finite=finite & jnp.isfinite(metrics["value_loss"]),
+            finite=finite,
         )
+        if args.disturber == "learned":
+            metrics["push_N"], metrics["push_noise_N"] = push_and_noise(
+                transitions.disturber_sample, rollout_log_std, args.max_force)
         # each Table 2 term's mean contribution per step (scale x dt x term)
         metrics.update({f"reward_terms/{name}": jnp.mean(value)
                         for name, value in reward_terms.items()})
@@ -858,9 +986,8 @@ def make_training(args: Args):
                                    naconmax=legged.WARP_CONTACTS_PER_ENV * args.num_envs))
     batched_env = BatchedEnv(env, args.num_envs)
     networks = make_networks(args, env)
-    optimiser = make_optimiser(args.max_grad_norm)(learning_rate=args.learning_rate)
-    disturber_optimiser = make_optimiser(args.max_grad_norm)(
-        learning_rate=args.disturber_learning_rate)
+    optimiser = make_optimiser()(learning_rate=args.learning_rate)
+    disturber_optimiser = make_optimiser()(learning_rate=args.disturber_learning_rate)
     return env, batched_env, networks, optimiser, disturber_optimiser
 
 
@@ -872,6 +999,7 @@ def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser
         obs_size, privileged_size = sizes["state"][0], sizes["privileged_state"][0]
         rng = jax.random.PRNGKey(args.seed)
         rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
+        k_env, k_clock = jax.random.split(k_env)
         params = {
             "actor": actor.init(k_actor, jnp.zeros((1, obs_size))),
             "critic": critic.init(k_critic, jnp.zeros((1, privileged_size))),
@@ -888,7 +1016,9 @@ def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser
             eta=jnp.float32(args.eta),
             lam=jnp.float32(args.lambda_init),
             learning_rate=jnp.float32(args.learning_rate),
-            env_state=batched_env.reset(k_env),
+            # each env's first episode at a random point of its clock, as legged_gym starts
+            env_state=legged.spread_episode_starts(batched_env.reset(k_env), k_clock,
+                                                   batched_env.env.episode_steps),
             episode_return=jnp.zeros(args.num_envs),
             episode_length=jnp.zeros(args.num_envs),
             iteration=jnp.int32(0),
@@ -902,6 +1032,11 @@ def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser
 # ---------------------------------------------------------------------------------------------
 # Logging and checkpoints
 # ---------------------------------------------------------------------------------------------
+
+
+def show(value, spec: str) -> str:
+    """value in format spec, or "-" in the same width where nothing was measured (None)."""
+    return format(value, spec) if value is not None else "-".center(len(format(0.0, spec)))
 
 
 class Logger:
@@ -928,14 +1063,16 @@ class Logger:
             self.wandb.log(metrics, step=iteration)
         if self.write and (iteration % self.args.log_every == 0
                            or iteration == self.args.iterations):
-            ret = metrics["episode_return"]
+            def v(key, spec):
+                return show(metrics.get(key), spec)
+
             print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{metrics['steps_per_s']:7,.0f} sps | return "
-                  f"{'   -  ' if ret is None else f'{ret:6.2f}'} | task {metrics['task_reward']:.3f}"
-                  f" | cost {metrics['cost']:.3f} | |d| {metrics['force_N']:5.1f} N | eta "
-                  f"{metrics['eta']:.3f} | lambda {metrics['lam']:.3f} | L_Hinf "
-                  f"{metrics['l_hinf']:+.3f} | kl {metrics['kl']:.4f} | level "
-                  f"{metrics['terrain_level']:.2f}", flush=True)
+                  f"{v('steps_per_s', '7,.0f')} sps | return {v('episode_return', '6.2f')} | "
+                  f"task {v('task_reward', '.3f')} | cost {v('cost', '.3f')} | |d| "
+                  f"{v('force_N', '5.1f')} N (push {v('push_N', '4.1f')}) | eta {v('eta', '.3f')}"
+                  f" | lambda {v('lam', '.3f')} | "
+                  f"L_Hinf {v('l_hinf', '+.3f')} | kl {v('kl', '.4f')} | level "
+                  f"{v('terrain_level', '.2f')}", flush=True)
 
     def close(self):
         self.file.close()
@@ -1119,9 +1256,10 @@ def main(args: Args) -> dict:
         report(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
                f"policy {policy_path}", flush=True)
     if metrics:
-        report(f"last iteration: task reward {metrics['task_reward']:.3f}, cost "
-               f"{metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, eta "
-               f"{metrics['eta']:.3f}, lambda {metrics['lam']:.3f}", flush=True)
+        report(f"last iteration: task reward {show(metrics['task_reward'], '.3f')}, cost "
+               f"{show(metrics['cost'], '.3f')}, mean force {show(metrics['force_N'], '.1f')} N, "
+               f"eta {show(metrics['eta'], '.3f')}, lambda {show(metrics['lam'], '.3f')}",
+               flush=True)
     return metrics
 
 

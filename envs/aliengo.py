@@ -20,7 +20,8 @@ What a step does (50 Hz policy, 4 physics substeps of 5 ms):
   R_task_max         the upper bound of task_reward (1.5)
   cost               R_task_max - task_reward, in [0, R_task_max]
   truncation         1.0 when the episode ended by time-out (bootstrap from the last state)
-  fell               1.0 when it ended by a fall (no bootstrap)
+  fell               1.0 when it ended by a fall: an absorbing state, no reward and maximum
+                     cost from then on (the learner's bootstrap; a non-finite state is a fall)
   terrain_level, terrain_column   the tile the episode started on (envs/terrain.py)
 `state.metrics` holds every reward term's contribution (scale * dt * raw term) by name; the
 reward is their sum, clipped at zero with `only_positive_rewards` (the default).
@@ -386,13 +387,16 @@ class AliengoEnv(Env):
         if c.only_positive_rewards:
             reward = jnp.maximum(reward, 0.0)
         task_reward = sum(TASK_REWARD_SCALES[name] * raw[name] for name in TASK_REWARD_SCALES)
+        # A non-finite physics state is a fall (below) with no task reward and maximum cost:
+        # one NaN cost would otherwise make the rollout's sum C, and so eta, NaN for good.
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        task_reward = jnp.where(finite, task_reward, 0.0)
         cost = jnp.maximum(self.R_task_max - task_reward, 0.0)
 
         # --- termination: fall, or time-out (truncation, which the learner bootstraps)
         rot = kin["rot"]
         roll = jnp.arctan2(rot[2, 1], rot[2, 2])
         pitch = jnp.arcsin(jnp.clip(-rot[2, 0], -1.0, 1.0))
-        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         fell = (
             self._fall_contact(data)
             | (jnp.abs(roll) > c.max_roll)

@@ -295,6 +295,16 @@ def initial_info(rng, command, params, history, R_task_max) -> dict:
     }
 
 
+def spread_episode_starts(state, rng: jax.Array, episode_steps: int):
+    """Batched states with each env's episode clock at a random step in [0, episode_steps), as
+    legged_gym does once at the start of training (init_at_random_ep_len). Started in step,
+    every env would time out and resample its command in the same control step, and each
+    rollout that holds that step would see a batch of time-outs, the next none."""
+    clock = state.info["episode_step"]  # (num_envs,)
+    start = jax.random.randint(rng, clock.shape, 0, episode_steps).astype(clock.dtype)
+    return state.replace(info={**state.info, "episode_step": start})
+
+
 def step_info(info: dict, *, rng, command, force, action, joint_vel, history, task_reward,
               cost, truncation, fell) -> dict:
     """Those entries after a step (a new dict; the env adds its own)."""

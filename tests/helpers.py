@@ -1,8 +1,14 @@
-"""Small helpers for tests: editing states, reading MuJoCo quantities natively."""
+"""Small helpers for tests: editing states, reading MuJoCo quantities natively, a physics-free
+env with a delayed push."""
+
+import types
 
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from brax.envs.base import State
+
+from envs import disturbance
 
 
 def with_info(state, **updates):
@@ -29,3 +35,75 @@ def body_rotation(qpos) -> np.ndarray:
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, np.asarray(qpos[3:7], np.float64))
     return rot.reshape(3, 3)
+
+
+def gae_reference(rewards, values, next_values, dones, gamma, lam):
+    """A_t = sum_k (gamma lam)^k delta_t+k up to and including the step that ends the episode."""
+    T, N = rewards.shape
+    advantages = np.zeros((T, N))
+    for n in range(N):
+        for t in range(T):
+            total, weight = 0.0, 1.0
+            for k in range(t, T):
+                delta = rewards[k, n] + gamma * next_values[k, n] - values[k, n]
+                total += weight * delta
+                if dones[k, n]:
+                    break
+                weight *= gamma * lam
+            advantages[t, n] = total
+    return advantages
+
+
+class DelayedPushEnv:
+    """Physics-free stand-in for the robot in which a push's effect on the cost arrives late,
+    as on the real one (a 100 N push on the standing Aliengo raises C by 0.03 after one step,
+    0.49 after 5, 1.02 after 10, and it falls by step 25).
+
+    The push's x component, in units of max force, enters a delay line and moves the "tilt"
+    `delay` control steps later: tilt <- decay * tilt + f_x(t - delay). The cost is
+    C = min(R_task_max, base_cost + |tilt|); |tilt| > fall_tilt is a fall; y and z pushes do
+    nothing and actions do nothing. The privileged observation holds the tilt, the delay line
+    and the episode clock, so the cost-to-go is a function of it. Brax-State-like, batched by
+    vmap, with the state.info entries the training and attack scripts read."""
+
+    action_size = 2
+    dt = 0.02
+    R_task_max = 1.5
+    curriculum = False
+
+    def __init__(self, delay=5, decay=0.5, base_cost=0.2, max_force=100.0, episode_steps=50,
+                 fall_tilt=1.0):
+        self.delay, self.decay, self.base_cost, self.fall_tilt = delay, decay, base_cost, fall_tilt
+        self.max_force, self.episode_steps = max_force, episode_steps
+        self.observation_size = {"state": (2,), "privileged_state": (delay + 2,)}
+        self.config = types.SimpleNamespace(max_force=max_force, action_scale=0.5)
+
+    def _state(self, tilt, pending, step, force, cost, fell, done, reward):
+        clock = step / self.episode_steps
+        info = {"episode_step": step, "disturbance": force, "cost": cost, "fell": fell,
+                "task_reward": self.R_task_max - cost, "terrain_level": jnp.int32(0),
+                "terrain_column": jnp.int32(0), "stood_up": jnp.float32(0.0)}
+        obs = {"state": jnp.stack([tilt, clock]),
+               "privileged_state": jnp.concatenate([tilt[None], pending, clock[None]])}
+        return State(pipeline_state={"tilt": tilt, "pending": pending}, obs=obs, reward=reward,
+                     done=done, metrics={"orientation": jnp.float32(0.0)}, info=info)
+
+    def reset(self, rng):
+        zero = jnp.float32(0.0)
+        return self._state(zero, jnp.zeros(self.delay), jnp.int32(0), jnp.zeros(3),
+                           jnp.float32(self.base_cost), zero, zero, zero)
+
+    def step(self, state, action):
+        force = disturbance.clip_force_norm(state.info["disturbance"], self.max_force)
+        pending = state.pipeline_state["pending"]
+        tilt = self.decay * state.pipeline_state["tilt"] + pending[0]  # the push of t - delay
+        pending = jnp.concatenate([pending[1:], force[:1] / self.max_force])
+        cost = jnp.minimum(self.R_task_max, self.base_cost + jnp.abs(tilt))
+        step = state.info["episode_step"] + 1
+        fell = (jnp.abs(tilt) > self.fall_tilt).astype(jnp.float32)
+        done = jnp.maximum(fell, (step >= self.episode_steps).astype(jnp.float32))
+        return self._state(tilt, pending, step, force, cost, fell, done,
+                           jnp.maximum(0.0, 1.0 - jnp.abs(tilt)))
+
+    def curriculum_move(self, state):
+        return jnp.int32(0)

@@ -377,6 +377,24 @@ def test_time_out_is_a_truncation(nominal):
             float(timed_out.info["fell"])) == (1.0, 1.0, 0.0)
 
 
+def test_saturated_motors_give_a_negative_sum_and_the_reward_is_clipped_at_zero(nominal):
+    state = nominal.reset(jax.random.PRNGKey(0))
+    state = nominal.step(state, jnp.full(12, 10.0))  # targets 5 rad away: every motor saturates
+    assert float(state.metrics["torque_limits"]) == pytest.approx(-10.0 * nominal.env.dt * 12)
+    assert sum(float(v) for v in state.metrics.values()) < -1.0
+    assert float(state.reward) == 0.0  # legged_gym's only_positive_rewards
+
+
+def test_a_non_finite_physics_state_is_a_fall_of_maximum_cost(nominal):
+    state = nominal.reset(jax.random.PRNGKey(0))
+    data = state.pipeline_state
+    broken = state.replace(pipeline_state=data.replace(qvel=data.qvel.at[0].set(jnp.nan)))
+    after = nominal.step(broken, ZERO_ACTION)
+    assert (float(after.done), float(after.info["task_reward"])) == (1.0, 0.0)
+    assert float(after.info["cost"]) == R_TASK_MAX
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(after.obs))
+
+
 def test_randomised_batched_rollout_with_50N_forces_stays_finite():
     """The default config (Table 3 randomisation, noise), vmapped: 2 s of random actions and
     random forces, with auto-reset; costs stay in [0, R_task_max]."""

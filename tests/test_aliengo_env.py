@@ -121,11 +121,27 @@ def test_rewards_match_hand_computation_on_a_real_step(nominal):
     assert float(s2.info["cost"]) == pytest.approx(1.5 - task, rel=2e-3, abs=1e-6)
 
 
-def test_torque_limit_term_counts_saturated_motors(nominal):
+def test_torque_limit_term_counts_saturated_motors_and_the_reward_is_clipped_at_zero(nominal):
     state = nominal.reset(jax.random.PRNGKey(0))
     # targets 5 rad away: Kp x 5 = 200 N m >> 35-44 N m, so all 12 motors saturate
     state = nominal.step(state, jnp.full(12, 10.0))
     assert float(state.metrics["torque_limits"]) == pytest.approx(-5.0 * nominal.env.dt * 12)
+    # the terms sum to less than zero; legged_gym's only_positive_rewards makes the reward 0
+    assert sum(float(v) for v in state.metrics.values()) < -0.5
+    assert float(state.reward) == 0.0
+
+
+def test_a_non_finite_physics_state_is_a_fall_of_maximum_cost(nominal):
+    """One NaN cost would make the rollout's sum C, and so eta, NaN for the rest of the run."""
+    state = nominal.reset(jax.random.PRNGKey(0))
+    data = state.pipeline_state
+    broken = state.replace(pipeline_state=data.replace(qvel=data.qvel.at[0].set(jnp.nan)))
+    after = nominal.step(broken, ZERO_ACTION)
+    assert (float(after.done), float(after.info["fell"])) == (1.0, 1.0)
+    assert float(after.info["task_reward"]) == 0.0
+    assert float(after.info["cost"]) == R_TASK_MAX  # the maximum
+    assert float(after.reward) == 0.0
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(after.obs))
 
 
 def test_time_out_is_a_truncation_and_a_fall_is_not(nominal):

@@ -48,15 +48,26 @@ def write_policy(path, obs_size=270, robot="aliengo", hidden=16):
 def fake_update_inputs(T=8, N=16, P=5, **overrides):
     args = ad.Args(**{"num_envs": N, "rollout_length": T, "num_minibatches": 2,
                       "update_epochs": 2, "hidden": (16,), "max_force": 100.0, **overrides})
-    net = ad.GaussianPolicy(args.hidden, 3, args.disturber_init_std)
-    optimiser = ad.make_optimiser(args)
+    networks, optimisers = ad.make_networks(args), ad.make_optimisers(args)
+    (net, critic), (optimiser, critic_optimiser) = networks, optimisers
     params = net.init(jax.random.PRNGKey(0), jnp.zeros((1, P)))
+    critic_params = critic.init(jax.random.PRNGKey(2), jnp.zeros((1, P)))
     ts = ad.AttackState(disturber_params=params, disturber_opt_state=optimiser.init(params),
+                        critic_params=critic_params,
+                        critic_opt_state=critic_optimiser.init(critic_params),
                         privileged_stats=ad.RunningStats.create(P), eta=jnp.float32(args.eta),
                         env_state=None, episode_return=jnp.zeros(N),
                         episode_length=jnp.zeros(N), iteration=jnp.int32(0),
                         rng=jax.random.PRNGKey(1))
-    return args, net, optimiser, ts
+    return args, networks, optimisers, ts
+
+
+def one_step_transitions(obs, cost, force_norm, sample, log_prob):
+    """Every step its own episode (done, nothing to bootstrap): the advantage is one-step."""
+    zeros = jnp.zeros(cost.shape)
+    return ad.Transition(privileged_obs=obs, cost=cost, force_norm=force_norm,
+                         done=jnp.ones(cost.shape), value=zeros, next_value=zeros,
+                         disturber_sample=sample, disturber_log_prob=log_prob)
 
 
 def fake_transitions(net, params, rng, cost_of_force, T=8, N=16, P=5):
@@ -65,37 +76,43 @@ def fake_transitions(net, params, rng, cost_of_force, T=8, N=16, P=5):
     mean, log_std = net.apply(params, obs)  # the stats are fresh: normalised obs = obs
     sample = mean + jnp.exp(log_std) * jax.random.normal(k_noise, mean.shape)
     force = ad.disturbance.clip_force_norm(sample, 1.0)
-    return ad.Transition(privileged_obs=obs, cost=cost_of_force(force),
-                         force_norm=jnp.linalg.norm(force, axis=-1), disturber_sample=sample,
-                         disturber_log_prob=ad.gaussian_log_prob(sample, mean, log_std))
+    return one_step_transitions(obs, cost_of_force(force), jnp.linalg.norm(force, axis=-1),
+                                sample, ad.gaussian_log_prob(sample, mean, log_std))
+
+
+SCALE = 150.0  # worst_cost_to_go: 1.5 / (1 - 0.99)
 
 
 def test_eta_follows_sum_cost_over_sum_force_unless_fixed():
-    tr = ad.Transition(privileged_obs=jnp.zeros((8, 16, 5)), cost=jnp.full((8, 16), 0.6),
-                       force_norm=jnp.full((8, 16), 0.2), disturber_sample=jnp.zeros((8, 16, 3)),
-                       disturber_log_prob=jnp.zeros((8, 16)))
+    tr = one_step_transitions(jnp.zeros((8, 16, 5)), jnp.full((8, 16), 0.6),
+                              jnp.full((8, 16), 0.2), jnp.zeros((8, 16, 3)), jnp.zeros((8, 16)))
     for fixed, expected in ((False, 0.9 * 1.0 + 0.1 * 3.0), (True, 1.0)):
-        args, net, optimiser, ts = fake_update_inputs(fixed_eta=fixed)
-        ts, metrics = ad.update(args, net, optimiser, ts, tr)
+        args, networks, optimisers, ts = fake_update_inputs(fixed_eta=fixed)
+        ts, metrics = ad.update(args, networks, optimisers, SCALE, ts, tr)
         assert float(ts.eta) == pytest.approx(expected, rel=1e-6)
         assert float(metrics["eta_update_skipped"]) == float(fixed)
     # no force: the guard keeps eta
-    args, net, optimiser, ts = fake_update_inputs()
-    ts, metrics = ad.update(args, net, optimiser, ts, tr._replace(force_norm=jnp.zeros((8, 16))))
+    args, networks, optimisers, ts = fake_update_inputs()
+    ts, metrics = ad.update(args, networks, optimisers, SCALE, ts,
+                            tr._replace(force_norm=jnp.zeros((8, 16))))
     assert float(ts.eta) == 1.0 and float(metrics["eta_update_skipped"]) == 1.0
-    # the uniform reference learns nothing and keeps eta
-    args, net, optimiser, ts = fake_update_inputs(disturber="uniform")
-    before = jax.tree.leaves(ts.disturber_params)
-    ts, _ = ad.update(args, net, optimiser, ts, tr)
-    assert float(ts.eta) == 1.0
-    assert all(np.array_equal(a, b) for a, b in zip(before, jax.tree.leaves(ts.disturber_params)))
+    # the random references learn nothing and keep eta
+    for reference in (dict(disturber="uniform"),
+                      dict(disturber="uniform-direction", force_magnitude=30.0)):
+        args, networks, optimisers, ts = fake_update_inputs(**reference)
+        before = jax.tree.leaves((ts.disturber_params, ts.critic_params))
+        ts, _ = ad.update(args, networks, optimisers, SCALE, ts, tr)
+        assert float(ts.eta) == 1.0
+        after = jax.tree.leaves((ts.disturber_params, ts.critic_params))
+        assert all(np.array_equal(a, b) for a, b in zip(before, after))
 
 
 def test_update_moves_the_disturber_towards_the_costly_direction():
     """Toy cost C = 1 + f_x (f in units of max force): the update pushes the mean towards +x."""
-    args, net, optimiser, ts = fake_update_inputs(fixed_eta=True, eta=0.2,
-                                                  disturber_learning_rate=3e-3)
-    step = jax.jit(lambda ts, tr: ad.update(args, net, optimiser, ts, tr)[0])
+    args, networks, optimisers, ts = fake_update_inputs(fixed_eta=True, eta=0.2,
+                                                        disturber_learning_rate=3e-3)
+    net, _ = networks
+    step = jax.jit(lambda ts, tr: ad.update(args, networks, optimisers, SCALE, ts, tr)[0])
     probe = jax.random.normal(jax.random.PRNGKey(7), (256, 5))
 
     def mean_force_x(ts):
@@ -112,19 +129,24 @@ def test_update_moves_the_disturber_towards_the_costly_direction():
     assert mean_force_x(ts) > 0.3
 
 
+def test_the_fixed_magnitude_reference_pushes_at_its_magnitude_in_random_directions():
+    args = ad.Args(policy="p.npz", disturber="uniform-direction", force_magnitude=37.0)
+    force, _, _ = ad.disturbance_force(args, None, None, jnp.zeros((4000, 5)),
+                                       jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(force), axis=-1), 37.0, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(force).mean(0), 0.0, atol=1.5)  # no preferred direction
+
+
 # ------------------------------------------------------------------------------- end to end
 
-# Against the zero-action policy, the paper's command vx = 1 m/s leaves the cost near 1 whatever
-# the pushes (the robot stands still: lin. vel. tracking is ~0 anyway), so there is little to
-# learn. At vx = 0.4 m/s the standing robot is on the steep part of the tracking kernel and a
-# push backwards raises the cost at once. With Algorithm 1's eta average, eta follows
-# sum C / sum ||d||, which here is dominated by the cost the pushes do not cause (about 0.6 per
-# step with ~0.3 ||d||), climbs to about 3 and makes the attacker shrink its force; with the eta
-# held low (--fixed-eta --eta 0.05) the attack maximises the cost, which is what is checked.
-# Learning rate 1e-2 so that a few iterations suffice (1e-3, the default, needs hundreds).
-# Measured (cost per step, mean over iterations 21-30, attacker vs uniform, same seed):
-# seed 1: 0.833 vs 0.526, seed 2: 0.713 vs 0.524, seed 3: 0.791 vs 0.500; at iteration 1 the
-# untrained attacker (about 32 N of noise) causes the same cost as the uniform one (0.65-0.68).
+# A CI-sized attack on MJX: 30 iterations of 32 envs x 32 steps against the zero-action policy.
+# That budget is 5x below what the default attacker needs (README, "Attacking a policy": with the
+# eta average and learning rate 1e-3 its falls rise over 50-100 iterations of 128 x 24 steps),
+# so this test holds eta low (--fixed-eta --eta 0.05) and learns at 1e-2: it checks that the
+# attack's pipeline, with its GAE over C - eta ||d|| and the value function, learns to cause cost
+# on the real robot. The default dynamics are tested on the physics-free toy
+# (tests/test_adversarial_game.py). At vx = 0.4 m/s the standing robot is on the steep part of
+# the tracking kernel, so a push raises the cost quickly.
 ATTACK = dict(num_envs=32, rollout_length=32, iterations=30, hidden=(32,),
               command=(0.4, 0.0, 0.0), fixed_eta=True, eta=0.05, disturber_learning_rate=1e-2,
               save_every=10, log_every=10)

@@ -12,33 +12,16 @@ import types
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 from brax.envs.base import State
 
 import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
+from tests.helpers import gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # ------------------------------------------------------------------------------- GAE
-
-
-def gae_reference(rewards, values, next_values, dones, gamma, lam):
-    """A_t = sum_k (gamma lam)^k delta_t+k up to and including the step that ends the episode."""
-    T, N = rewards.shape
-    advantages = np.zeros((T, N))
-    for n in range(N):
-        for t in range(T):
-            total, weight = 0.0, 1.0
-            for k in range(t, T):
-                delta = rewards[k, n] + gamma * next_values[k, n] - values[k, n]
-                total += weight * delta
-                if dones[k, n]:
-                    break
-                weight *= gamma * lam
-            advantages[t, n] = total
-    return advantages
 
 
 def test_gae_matches_a_python_loop_with_falls_and_time_outs():
@@ -80,6 +63,7 @@ class WalkEnv:
     action_size = 2
     observation_size = {"state": (2,), "privileged_state": (3,)}
     terrain_map = types.SimpleNamespace(num_levels=5)
+    episode_steps = 3
 
     def __init__(self, curriculum):
         self.curriculum = curriculum
@@ -119,16 +103,20 @@ class WalkEnv:
 def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, curriculum):
     """V(s_t+1) of each step is reused as the next step's V(s_t), and where an episode ends
     the fresh draw's values are used: every stored V and V_cost must still equal the critics
-    of the stored state, and next values those of the step's own successor (0 after a fall).
+    of the stored state, and next values those of the step's own successor (after a fall: V 0,
+    V_cost the absorbing maximum).
     Both training scripts (the biped's has no curriculum)."""
     env = WalkEnv(curriculum)
     args = script.Args(num_envs=6, rollout_length=9, actor_hidden=(8,), critic_hidden=(8,),
                        init_action_std=1.0, num_devices=1)
     batched = script.BatchedEnv(env, args.num_envs)
     networks = script.make_networks(args, env)
-    optimiser = script.make_optimiser(1.0)(learning_rate=1e-3)
+    optimiser = script.make_optimiser()(learning_rate=1e-3)
     ts, _ = script.init_train_state(args, batched, networks, optimiser, optimiser,
                                     script.make_mesh(args))
+    start = ts.env_state  # its observation shows the clock: match the spread starts
+    ts = ts.replace(env_state=jax.vmap(env.state_at)(
+        start.pipeline_state, start.info["episode_step"], start.info["terrain_level"]))
     ts = ts.replace(privileged_stats=ts.privileged_stats.update(  # a non-trivial normaliser
         jax.random.normal(jax.random.PRNGKey(3), (2, 6, 3)) * 2.0 + 1.0))
     _, tr, _ = jax.jit(lambda ts: script.rollout(args, batched, networks, ts))(ts)
@@ -136,7 +124,8 @@ def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, 
     def critics(privileged_obs):
         privileged_n = ts.privileged_stats.normalise(privileged_obs)
         return (networks[1].apply(ts.params["critic"], privileged_n),
-                networks[2].apply(ts.params["cost_critic"], privileged_n))
+                script.worst_cost_to_go(args)
+                * networks[2].apply(ts.params["cost_critic"], privileged_n))
 
     done, fell = np.asarray(tr.done), np.asarray(tr.reward > 0) * np.asarray(tr.done)
     assert 0 < fell.sum() < done.sum()  # falls and time-outs both occur
@@ -147,8 +136,9 @@ def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, 
         [tr.action[..., 0], jnp.ones_like(tr.reward), jnp.zeros_like(tr.reward)], axis=-1)
     next_value, next_cost_value = critics(successor)
     np.testing.assert_allclose(tr.next_value, next_value * (1 - fell), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(tr.next_cost_value, next_cost_value * (1 - fell), rtol=1e-5,
-                               atol=1e-6)
+    # a fall: the absorbing state of maximum cost, C_max / (1 - gamma_2) = 1.5 / 0.01
+    np.testing.assert_allclose(tr.next_cost_value,
+                               np.where(fell > 0, 150.0, next_cost_value), rtol=1e-5, atol=1e-4)
     # a step after an episode end starts from a fresh draw (step count and x jump)
     restarted = done[:-1] > 0
     assert np.all(np.asarray(tr.privileged_obs[1:, :, 1])[restarted] < 3.0)
@@ -177,10 +167,12 @@ def test_hinf_term_and_its_clipped_surrogate_by_hand():
     assert float(hp.hinf_loss(jnp.ones(2), h, 0.2)) == pytest.approx(1.05, rel=1e-6)
 
 
-def test_lambda_dual_step_and_it_never_goes_negative():
-    assert float(hp.dual_update(1.0, 0.5, 0.1)) == pytest.approx(0.95)  # constraint holds
-    assert float(hp.dual_update(1.0, -1.0, 0.1)) == pytest.approx(1.1)  # violated: grows
-    assert float(hp.dual_update(1.0, 20.0, 0.1)) == 0.0  # clipped at zero
+@pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
+def test_lambda_dual_step_stays_in_zero_to_lambda_max(script):
+    assert float(script.dual_update(1.0, 0.5, 0.1, 10.0)) == pytest.approx(0.95)  # holds
+    assert float(script.dual_update(1.0, -1.0, 0.1, 10.0)) == pytest.approx(1.1)  # violated
+    assert float(script.dual_update(1.0, 20.0, 0.1, 10.0)) == 0.0  # clipped at zero
+    assert float(script.dual_update(9.9, -5.0, 0.1, 10.0)) == 10.0  # and at lambda_max
 
 
 def test_eta_moves_towards_cost_over_force_and_skips_without_force():
@@ -230,47 +222,6 @@ def test_hinf_term_is_absent_with_no_hinf_loss():
 
     assert loss(False, 0.0) == loss(False, 100.0)
     assert loss(True, 0.0) != pytest.approx(loss(True, 100.0))
-
-
-def test_disturber_learns_to_push_towards_the_costly_direction():
-    """Toy cost C = 1 + f_x (f in units of max force): a few PPO updates of the disturber
-    move its mean force towards +x."""
-    args = hp.Args(critic_hidden=(32,), disturber_init_std=0.3)
-    net = hp.GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std)
-    rng = jax.random.PRNGKey(0)
-    obs = jax.random.normal(rng, (256, 5))
-    params = net.init(rng, obs[:1])
-    optimiser = hp.make_optimiser(1.0)(learning_rate=3e-3)
-    opt_state = optimiser.init(params)
-    stats = hp.RunningStats.create(5)
-    eta = 0.2
-
-    def mean_force_x(params):
-        mean, _ = net.apply(params, obs)
-        return float(jnp.mean(mean[:, 0]))
-
-    @jax.jit
-    def iteration(params, opt_state, rng):
-        mean, log_std = net.apply(params, obs)
-        sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
-        force = hp.disturbance.clip_force_norm(sample, 1.0)
-        cost = 1.0 + force[:, 0]
-        batch = {"privileged_obs": obs, "disturber_sample": sample,
-                 "disturber_log_prob": hp.gaussian_log_prob(sample, mean, log_std),
-                 "disturber_advantage": hp.disturber_advantage(
-                     cost, jnp.linalg.norm(force, axis=-1), eta)}
-        for _ in range(4):
-            grads, _ = jax.grad(hp.disturber_loss, has_aux=True)(params, batch, net, stats, args)
-            updates, opt_state = optimiser.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
-        return params, opt_state
-
-    before = mean_force_x(params)
-    for i in range(15):
-        params, opt_state = iteration(params, opt_state, jax.random.PRNGKey(i + 1))
-    after = mean_force_x(params)
-    assert abs(before) < 0.05
-    assert after > 0.3
 
 
 # ------------------------------------------------------------------------------- end to end
