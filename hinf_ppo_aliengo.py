@@ -138,6 +138,9 @@ class Args:
     does not shrink the bound mid-run)"""
     eta: float = 1.0
     """initial eta, cost per unit of ||d|| (||d|| = force / max force, C before dt scaling)"""
+    fixed_eta: bool = False
+    """hold eta at --eta (Eq. 7's sub-optimal problem "for a given eta") instead of Algorithm 1's
+    average of sum C / sum ||d||"""
     lambda_init: float = 1.0
     """initial Lagrange multiplier lambda of the H-infinity constraint"""
     lambda_max: float = 10.0
@@ -845,6 +848,8 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
     lam = dual_update(ts.lam, mean_h, args.alpha, args.lambda_max) if args.hinf_loss else ts.lam
     eta, eta_skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
                                   tr.cost.size, args.eta_min_force_norm)
+    if args.fixed_eta:
+        eta, eta_skipped = ts.eta, jnp.array(True)
     metrics.update(l_hinf=mean_h, eta_update_skipped=eta_skipped.astype(jnp.float32),
                    value_mean=jnp.mean(tr.value))
 

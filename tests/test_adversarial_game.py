@@ -376,6 +376,12 @@ def test_update_takes_the_lambda_and_eta_steps_of_algorithm_1(script):
     assert float(ts.lam) == pytest.approx(lam, rel=1e-5)
     eta = 0.9 * 1.5 + 0.1 * float(jnp.sum(cost)) / float(jnp.sum(force_norm))
     assert float(ts.eta) == pytest.approx(eta, rel=1e-5)
+    # --fixed-eta holds it (Eq. 7's "for a given eta"); lambda still steps
+    toy, _ = toy_training(script, num_envs=8, rollout_length=4, num_minibatches=2,
+                          alpha=0.3, lambda_init=2.0, eta=1.5, fixed_eta=True)
+    ts, _ = jax.jit(lambda ts, tr: script.update(
+        toy.args, toy.networks, toy.optimiser, toy.d_optimiser, ts, tr))(toy.ts, tr)
+    assert float(ts.eta) == 1.5 and float(ts.lam) == pytest.approx(lam, rel=1e-5)
 
 
 @TRAINING_SCRIPTS
