@@ -2,7 +2,7 @@
 runs/NAME/metrics.jsonl: the mean of each metric over each block (missing values skipped).
 
     python tools/summarise_runs.py runs/ours_s1 runs/baseline_s1 --block 50 \\
-        --keys task_reward episode_length_s fall_fraction force_N eta lam
+        --keys task_reward episode_length_s fall_fraction force_N eta lam --plot curves.png
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import dataclasses
 import json
 import os
 import sys
+from typing import Optional
 
 import numpy as np
 import tyro
@@ -25,6 +26,10 @@ class Args:
     """metrics to show, one column each"""
     block: int = 50
     """iterations per row"""
+    plot: Optional[str] = None
+    """also draw each metric against iterations, one panel per key, to this PNG"""
+    smooth: int = 10
+    """--plot: moving average over this many iterations"""
 
 
 def read_log(run: str) -> list[dict]:
@@ -58,6 +63,38 @@ def table(args: Args) -> str:
     return "\n".join(lines)
 
 
+def plot(args: Args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = min(3, len(args.keys))
+    rows = -(-len(args.keys) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.0 * rows), squeeze=False)
+    for run in args.runs:
+        log = read_log(run)
+        for ax, key in zip(axes.flat, args.keys):
+            points = [(r["iteration"], r[key]) for r in log if r.get(key) is not None]
+            if not points:
+                continue
+            x, y = map(np.asarray, zip(*points))
+            k = max(1, min(args.smooth, len(y)))
+            y = np.convolve(y, np.ones(k) / k, mode="valid")
+            ax.plot(x[k - 1:], y, label=os.path.basename(os.path.normpath(run)))
+            ax.set_title(key, fontsize=10)
+            ax.set_xlabel("iteration", fontsize=8)
+    for ax in axes.flat[len(args.keys):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.plot, dpi=110)
+    print(f"wrote {args.plot}")
+
+
 if __name__ == "__main__":
-    print(table(tyro.cli(Args)))
+    cli_args = tyro.cli(Args)
+    print(table(cli_args))
+    if cli_args.plot:
+        plot(cli_args)
     sys.exit(0)
