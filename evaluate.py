@@ -108,18 +108,55 @@ def validate(args: Args) -> Args:
     if args.terrain == "curriculum":
         raise UserError("--terrain: curriculum is the training map; evaluate on flat or one "
                         "tile type (rough_slope_up, stairs_up, discrete, ...)")
+    from envs.terrain import TILE_TYPES
+
+    if args.terrain not in ("flat",) + TILE_TYPES:
+        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; choose flat or one of "
+                        f"{', '.join(TILE_TYPES)}")
     if not 0.0 <= args.difficulty <= 1.0:
         raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
     if args.seeds < 1:
         raise UserError(f"--seeds: must be >= 1, got {args.seeds}")
-    if not args.episode_s >= 0.02:
-        raise UserError(f"--episode-s: must be at least one control step (0.02 s), "
+    if not 0.02 <= args.episode_s < math.inf:
+        raise UserError(f"--episode-s: must be finite and at least one control step (0.02 s), "
                         f"got {args.episode_s}")
     if args.axis not in AXES:
         raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
+    if args.command_vx is not None and not math.isfinite(args.command_vx):
+        raise UserError(f"--command-vx: must be a finite velocity (m/s), got {args.command_vx}")
+    if not 0 <= args.seed < 2**32:
+        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    if any(not label.strip() for label in args.labels):
+        raise UserError("--labels: a label is empty")
     if args.out_dir is None:
         args.out_dir = os.path.join("runs", f"eval__{args.protocol}__{args.terrain}")
+    problem = output_problem(args.out_dir, folder=True)
+    if problem:
+        raise UserError(f"--out-dir: {problem}")
     return args
+
+
+def output_problem(path: str, folder: bool) -> Optional[str]:
+    """Why path cannot be written as a folder (or a file), or None. Missing parent folders are
+    created when the output is written, so the nearest existing one must be a writable folder;
+    checked before any work, so that a mistake costs no simulation."""
+    if not path:
+        return "the path is empty"
+    if os.path.exists(path):
+        if folder != os.path.isdir(path):
+            return (f"{path} is a folder, not a file" if os.path.isdir(path)
+                    else f"{path} is a file, not a folder")
+        if not os.access(path, os.W_OK | (os.X_OK if folder else 0)):
+            return f"{path} is not writable"
+        return None
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    return None
 
 
 # Heavy imports after Args.

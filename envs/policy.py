@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import re
+import zipfile
 
 import jax
 import jax.numpy as jnp
@@ -63,44 +65,108 @@ class MLPFile:
 
 
 def _read(path: str, what: str) -> dict:
-    if not os.path.isfile(path):
+    """Every array of the .npz at path; PolicyFileError naming the file unless it is a zip of
+    plain (non-object) arrays. np.load runs with allow_pickle=False: pickled entries are refused,
+    as a file from elsewhere could run code when unpickled."""
+    if not os.path.exists(path):
         raise PolicyFileError(f"no {what} file at {path}")
+    if not os.path.isfile(path):
+        raise PolicyFileError(f"{path} is a folder, not a {what} file")
+    if not zipfile.is_zipfile(path):
+        raise PolicyFileError(f"{path} is not a {what} file (not a .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except Exception:
-        raise PolicyFileError(f"{path} is not a {what} file (not a readable .npz)") from None
+            arrays = {}
+            for key in data.files:
+                try:
+                    arrays[key] = data[key]
+                except ValueError as error:
+                    if "pickle" not in str(error):
+                        raise
+                    # an object array, which only unpickling would read
+                    raise PolicyFileError(f"{path}: entry {key!r} is a pickled object, not a "
+                                          f"numeric array (not read)") from None
+            return arrays
+    except PolicyFileError:
+        raise
+    except Exception as error:
+        raise PolicyFileError(f"{path} is not a {what} file (not a readable .npz: "
+                              f"{type(error).__name__})") from None
+
+
+def _numeric(arrays: dict, key: str, path: str, ndim: int) -> np.ndarray:
+    """arrays[key] as float32, checked real-numbered, of ndim dimensions and finite."""
+    if key not in arrays:
+        raise PolicyFileError(f"{path}: array {key!r} is missing")
+    value = arrays[key]
+    if value.dtype.kind not in "fiu":
+        raise PolicyFileError(f"{path}: array {key!r} is not numeric (dtype {value.dtype})")
+    if value.ndim != ndim:
+        raise PolicyFileError(f"{path}: array {key!r} has shape {value.shape}, expected "
+                              f"{ndim} dimension{'s' if ndim != 1 else ''}")
+    value = value.astype(np.float32)
+    if not np.all(np.isfinite(value)):
+        raise PolicyFileError(f"{path}: array {key!r} holds NaN or infinite values")
+    return value
 
 
 def _mlp(arrays: dict, prefix: str, path: str, what: str) -> tuple:
     found = {}
-    for key, value in arrays.items():
+    for key in arrays:
         match = _DENSE.search(key)
         if key.startswith(prefix) and match:
-            found.setdefault(int(match.group(1)), {})[match.group(2)] = value.astype(np.float32)
-    if not found or sorted(found) != list(range(len(found))):
-        raise PolicyFileError(f"{path} has no complete {what} network ({prefix!r} layers)")
-    layers = tuple((found[i]["kernel"], found[i]["bias"]) for i in range(len(found)))
-    for (k0, _), (k1, _) in zip(layers, layers[1:]):
+            found.setdefault(int(match.group(1)), {})[match.group(2)] = key
+    if not found:
+        raise PolicyFileError(f"{path} has no {what} network (no {prefix!r} Dense layers)")
+    for i in range(max(found) + 1):
+        for part in ("kernel", "bias"):
+            if part not in found.get(i, {}):
+                raise PolicyFileError(f"{path}: the {what} network's Dense_{i} {part} is missing")
+    layers = []
+    for i in range(len(found)):
+        kernel = _numeric(arrays, found[i]["kernel"], path, 2)
+        bias = _numeric(arrays, found[i]["bias"], path, 1)
+        if bias.shape != (kernel.shape[1],):
+            raise PolicyFileError(f"{path}: the {what} network's Dense_{i} bias has shape "
+                                  f"{bias.shape}, its kernel {kernel.shape}")
+        layers.append((kernel, bias))
+    for i, ((k0, _), (k1, _)) in enumerate(zip(layers, layers[1:])):
         if k0.shape[1] != k1.shape[0]:
-            raise PolicyFileError(f"{path}: layer sizes of the {what} network do not chain")
-    return layers
+            raise PolicyFileError(f"{path}: layer sizes of the {what} network do not chain "
+                                  f"(Dense_{i} {k0.shape}, Dense_{i + 1} {k1.shape})")
+    return tuple(layers)
+
+
+def _meta(arrays: dict, path: str, what: str) -> dict:
+    if "__meta__" not in arrays:
+        raise PolicyFileError(f"{path} is not a {what} file (no __meta__ entry)")
+    entry = arrays["__meta__"]
+    if entry.ndim != 0 or entry.dtype.kind not in "US":
+        raise PolicyFileError(f"{path}: __meta__ is not a JSON string")
+    try:
+        meta = json.loads(entry.item())
+    except json.JSONDecodeError as error:
+        raise PolicyFileError(f"{path}: __meta__ is not JSON ({error.msg} at character "
+                              f"{error.pos})") from None
+    if not isinstance(meta, dict):
+        raise PolicyFileError(f"{path}: __meta__ is not a JSON object")
+    return meta
 
 
 def _load(path: str, prefix: str, mean_key: str, var_key: str, what: str) -> MLPFile:
     arrays = _read(path, what)
-    if "__meta__" not in arrays:
-        raise PolicyFileError(f"{path} is not a {what} file (no __meta__ entry)")
-    meta = json.loads(str(arrays["__meta__"]))
+    meta = _meta(arrays, path, what)
     layers = _mlp(arrays, prefix, path, what)
-    log_std_key = f"{prefix}['params']['log_std']"
-    if mean_key not in arrays or var_key not in arrays or log_std_key not in arrays:
-        raise PolicyFileError(f"{path} is not a {what} file (normaliser or log std missing)")
-    mlp = MLPFile(layers, arrays[log_std_key].astype(np.float32),
-                  arrays[mean_key].astype(np.float32), arrays[var_key].astype(np.float32), meta)
-    if mlp.obs_mean.shape != (mlp.input_size,):
-        raise PolicyFileError(f"{path}: normaliser size {mlp.obs_mean.shape} does not match "
-                              f"the network's input {mlp.input_size}")
+    mlp = MLPFile(layers, _numeric(arrays, f"{prefix}['params']['log_std']", path, 1),
+                  _numeric(arrays, mean_key, path, 1), _numeric(arrays, var_key, path, 1), meta)
+    for name, value, side, size in ((mean_key, mlp.obs_mean, "input", mlp.input_size),
+                                    (var_key, mlp.obs_var, "input", mlp.input_size),
+                                    ("log_std", mlp.log_std, "output", mlp.output_size)):
+        if value.shape != (size,):
+            raise PolicyFileError(f"{path}: {name} has shape {value.shape}, the network's "
+                                  f"{side} is {size}")
+    if np.any(mlp.obs_var < 0):
+        raise PolicyFileError(f"{path}: {var_key} has negative variances")
     return mlp
 
 
@@ -118,6 +184,11 @@ def load_attacker(path: str) -> MLPFile:
     attacker = _load(path, "disturber", "privileged_mean", "privileged_var", "attacker")
     if "max_force" not in attacker.meta or "robot" not in attacker.meta:
         raise PolicyFileError(f"{path}: __meta__ lacks max_force or robot")
+    max_force = attacker.meta["max_force"]
+    if (isinstance(max_force, bool) or not isinstance(max_force, (int, float))
+            or not 0 < max_force < math.inf):
+        raise PolicyFileError(f"{path}: __meta__ max_force must be a positive number of "
+                              f"newtons, got {max_force!r}")
     return attacker
 
 
