@@ -13,12 +13,16 @@ a ten-line forward pass, and the robot then needs nothing but NumPy.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
+import math
 import os
 import sys
+import tempfile
+from typing import Annotated, Optional
 
 import numpy as np
+import tyro
 
 from envs import legged
 from envs.policy import PolicyFileError, load_policy
@@ -77,34 +81,113 @@ def manifest(policy_meta: dict, layers) -> dict:
     }
 
 
+REQUIRED_META = ("history_length", "action_size", "action_scale", "control_dt")
+
+
+def check_policy(policy, policy_path: str) -> None:
+    """The training script's __meta__ entries the manifest states, positive and finite, and
+    consistent with the network: PolicyFileError (one line) where not."""
+    for key in REQUIRED_META:
+        value = policy.meta.get(key)
+        if (isinstance(value, bool) or not isinstance(value, (int, float))
+                or not 0 < value < math.inf):
+            raise PolicyFileError(f"{policy_path}: __meta__ {key} must be a positive number, "
+                                  f"got {value!r}")
+    expected = policy.meta["history_length"] * legged.PROPRIO_SIZE
+    if policy.input_size != expected or policy.output_size != policy.meta["action_size"]:
+        raise PolicyFileError(
+            f"{policy_path} maps {policy.input_size} observations to {policy.output_size} "
+            f"actions; its __meta__ says {expected} ({policy.meta['history_length']} frames of "
+            f"{legged.PROPRIO_SIZE}) and {policy.meta['action_size']}")
+
+
 def export(policy_path: str, out_dir: str) -> tuple[str, str]:
+    """Writes out_dir/policy.npz and policy.json, each through a temporary file in out_dir
+    renamed over the old one, so that a failed export leaves no half-written file."""
     policy = load_policy(policy_path)
-    os.makedirs(out_dir, exist_ok=True)
+    check_policy(policy, policy_path)
     arrays = {"obs_mean": policy.obs_mean, "obs_var": policy.obs_var}
     for i, (kernel, bias) in enumerate(policy.layers):
         arrays[f"layer_{i}_kernel"], arrays[f"layer_{i}_bias"] = kernel, bias
+    text = json.dumps(manifest(policy.meta, policy.layers), indent=2)
+    os.makedirs(out_dir, exist_ok=True)
     npz_path = os.path.join(out_dir, "policy.npz")
     json_path = os.path.join(out_dir, "policy.json")
-    np.savez(npz_path, **arrays)
-    with open(json_path, "w") as f:
-        json.dump(manifest(policy.meta, policy.layers), f, indent=2)
+    umask = os.umask(0)
+    os.umask(umask)
+    written = []
+    try:
+        for path, write in ((npz_path, lambda f: np.savez(f, **arrays)),
+                            (json_path, lambda f: f.write(text.encode()))):
+            with tempfile.NamedTemporaryFile(dir=out_dir, prefix=".export.", suffix=".tmp",
+                                             delete=False) as f:
+                written.append(f.name)
+                write(f)
+            os.chmod(f.name, 0o666 & ~umask)  # as open() would create it, not mkstemp's 0600
+        for tmp, path in zip(written, (npz_path, json_path)):
+            os.replace(tmp, path)
+    finally:
+        for tmp in written:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     return npz_path, json_path
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("policy", help="a policy.npz written by a training script")
-    parser.add_argument("--out-dir", default=None, help="default: export/ beside the policy")
-    args = parser.parse_args(argv)
-    out_dir = args.out_dir or os.path.join(os.path.dirname(os.path.abspath(args.policy)), "export")
+@dataclasses.dataclass
+class Args:
+    policy: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="POLICY")]
+    """a policy.npz written by a training script"""
+    out_dir: Optional[str] = None
+    """output folder (created with its parents); default: export/ beside the policy"""
+
+
+class UserError(Exception):
+    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+def output_problem(path: str) -> Optional[str]:
+    """Why path cannot be written as a folder, or None (as evaluate.output_problem: missing
+    parents are created, so the nearest existing one must be a writable folder)."""
+    if not path:
+        return "the path is empty"
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            return f"{path} is a file, not a folder"
+        return None if os.access(path, os.W_OK | os.X_OK) else f"{path} is not writable"
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{parent} is a file, not a folder"
+    return None if os.access(parent, os.W_OK | os.X_OK) else f"{parent} is not writable"
+
+
+def main(args: Args) -> None:
+    out_dir = args.out_dir
+    if out_dir is None:
+        out_dir = os.path.join(os.path.dirname(os.path.abspath(args.policy)), "export")
+    problem = output_problem(out_dir)
+    if problem:
+        raise UserError(f"--out-dir: {problem}")
+    if os.path.abspath(os.path.join(out_dir, "policy.npz")) == os.path.abspath(args.policy):
+        raise UserError(f"--out-dir: {out_dir} would overwrite the policy being exported; "
+                        f"choose another folder")
     try:
         npz_path, json_path = export(args.policy, out_dir)
     except PolicyFileError as error:
+        raise UserError(str(error)) from None
+    print(f"wrote {npz_path} and {json_path}")
+
+
+def cli(argv=None) -> int:
+    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    try:
+        main(args)
+    except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(f"wrote {npz_path} and {json_path}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

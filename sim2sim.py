@@ -26,17 +26,20 @@ reward and cost; the biped also the time stood up and r_ori).
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import functools
 import json
+import math
 import os
 import sys
 import types
+from typing import Annotated, Optional
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import tyro
 
 import evaluate
 from deploy.numpy_policy import NumpyPolicy
@@ -206,18 +209,13 @@ def run(export_dir: str, protocol: str = "none", terrain_name: str = "flat",
     """One episode. Returns metrics plus the per-step records (vx, force, qpos, ...).
     command: (vx, vy, yaw rate), default DEFAULT_COMMAND[robot].
     open_viewer(model, data), if given, returns a viewer synced after every control step.
-    Raises ValueError (one line) for a protocol or terrain the policy's robot does not run."""
+    Raises ValueError (one line) for a malformed export (deploy.numpy_policy.ExportFileError)
+    or a protocol or terrain the policy's robot does not run."""
     policy = NumpyPolicy(os.path.join(export_dir, "policy.npz"),
                          os.path.join(export_dir, "policy.json"))
     manifest = policy.manifest
+    check_robot(manifest, protocol, terrain_name)
     robot = manifest["robot"]
-    if robot not in MODULES:
-        raise ValueError(f"sim2sim runs aliengo and a1_biped policies; this one is for {robot}")
-    if protocol not in PROTOCOLS[robot]:
-        raise ValueError(f"--protocol: {protocol} does not apply to the {robot} policy; "
-                         f"choose one of {', '.join(PROTOCOLS[robot])}")
-    if robot == "a1_biped" and terrain_name != "flat":
-        raise ValueError(f"--terrain: the A1 biped runs on flat ground only, got {terrain_name}")
     module = MODULES[robot]
     command = np.asarray(DEFAULT_COMMAND[robot] if command is None else command, np.float64)
     model, field, origin = full_contact_model(robot, terrain_name, difficulty, physics_dt)
@@ -319,58 +317,112 @@ def summary(result: dict) -> str:
     return line
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("export_dir", help="folder with export_policy.py's policy.npz and .json")
-    parser.add_argument("--protocol", default="none",
-                        choices=tuple(dict.fromkeys(p for ps in PROTOCOLS.values() for p in ps)),
-                        help="aliengo: none, continuous, sudden; a1_biped: none, biped-impulse")
-    parser.add_argument("--axis", default="x", choices=AXES,
-                        help="biped-impulse: push along the heading frame's x or y")
-    parser.add_argument("--command", type=float, nargs=3, default=None,
-                        metavar=("VX", "VY", "YAW_RATE"),
-                        help="m/s, m/s, rad/s; default 1 0 0 (aliengo), 0 0 0 (a1_biped)")
-    parser.add_argument("--terrain", default="flat",
-                        help="flat or a tile type, e.g. stairs_up (a1_biped: flat only)")
-    parser.add_argument("--difficulty", type=float, default=0.5)
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--physics-dt", type=float, default=0.002, help="s; must divide 0.02")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default=None, help="metrics JSON (default: export_dir/sim2sim.json)")
-    parser.add_argument("--video", default=None, help="MP4 path, where OpenGL rendering works")
-    parser.add_argument("--viewer", action="store_true", help="live mujoco.viewer (a display)")
-    args = parser.parse_args(argv)
+@dataclasses.dataclass
+class Args:
+    export_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="EXPORT_DIR")]
+    """folder with export_policy.py's policy.npz and policy.json"""
+    protocol: str = "none"
+    """aliengo: none, continuous, sudden; a1_biped: none, biped-impulse"""
+    axis: str = "x"
+    """biped-impulse: push along the heading frame's x or y"""
+    command: Optional[tuple[float, float, float]] = None
+    """VX VY YAW_RATE, m/s, m/s, rad/s; default 1 0 0 (aliengo), 0 0 0 (a1_biped)"""
+    terrain: str = "flat"
+    """flat or a tile type, e.g. stairs_up (a1_biped: flat only)"""
+    difficulty: float = 0.5
+    """terrain difficulty in [0, 1]"""
+    seconds: float = 20.0
+    """episode length, s (at least one 0.02 s control step)"""
+    physics_dt: float = 0.002
+    """physics step, s; must divide the 0.02 s control period"""
+    seed: int = 0
+    """seed of the force schedule"""
+    out: Optional[str] = None
+    """metrics JSON (default: export_dir/sim2sim.json); missing folders are created"""
+    video: Optional[str] = None
+    """MP4 path, where OpenGL rendering works"""
+    viewer: bool = False
+    """live mujoco.viewer (needs a display)"""
+
+
+class UserError(Exception):
+    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+def check_robot(manifest: dict, protocol: str, terrain_name: str) -> None:
+    """ValueError (one line) for a protocol or terrain the policy's robot does not run."""
+    robot = manifest["robot"]
+    if robot not in MODULES:
+        raise ValueError(f"sim2sim runs aliengo and a1_biped policies; this one is for {robot}")
+    if protocol not in PROTOCOLS[robot]:
+        raise ValueError(f"--protocol: {protocol} does not apply to the {robot} policy; "
+                         f"choose one of {', '.join(PROTOCOLS[robot])}")
+    if robot == "a1_biped" and terrain_name != "flat":
+        raise ValueError(f"--terrain: the A1 biped runs on flat ground only, got {terrain_name}")
+
+
+def validate(args: Args) -> NumpyPolicy:
+    """Every flag and the exported files, before any simulation: the policy, or UserError."""
+    protocols = tuple(dict.fromkeys(p for ps in PROTOCOLS.values() for p in ps))
+    if args.protocol not in protocols:
+        raise UserError(f"--protocol: unknown protocol {args.protocol!r}; choose one of "
+                        f"{', '.join(protocols)}")
+    if args.axis not in AXES:
+        raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
+    if args.command is not None and not all(math.isfinite(c) for c in args.command):
+        raise UserError(f"--command: VX VY YAW_RATE must be finite, got "
+                        f"{' '.join(str(c) for c in args.command)}")
+    if args.terrain not in ("flat",) + terrain.TILE_TYPES:
+        raise UserError(f"--terrain: choose flat or one of {', '.join(terrain.TILE_TYPES)}")
+    if not 0.0 <= args.difficulty <= 1.0:
+        raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
+    if not 0.02 <= args.seconds < math.inf:
+        raise UserError(f"--seconds: must be finite and at least one control step (0.02 s), "
+                        f"got {args.seconds}")
+    if not (0.0 < args.physics_dt <= 0.02
+            and abs(0.02 / args.physics_dt - round(0.02 / args.physics_dt)) < 1e-6):
+        raise UserError(f"--physics-dt: must divide the 0.02 s control period, got "
+                        f"{args.physics_dt}")
+    if not 0 <= args.seed < 2**32:
+        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    if not os.path.isdir(args.export_dir):
+        raise UserError(f"{args.export_dir} is not a folder (run export_policy.py first)")
     for name in ("policy.npz", "policy.json"):
         if not os.path.isfile(os.path.join(args.export_dir, name)):
-            print(f"error: no {name} in {args.export_dir} (run export_policy.py first)",
-                  file=sys.stderr)
-            return 2
-    if args.terrain not in ("flat",) + terrain.TILE_TYPES:
-        print(f"error: --terrain: choose flat or one of {', '.join(terrain.TILE_TYPES)}",
-              file=sys.stderr)
-        return 2
-    steps = 0.02 / args.physics_dt
-    if args.physics_dt <= 0 or abs(steps - round(steps)) > 1e-6:
-        print("error: --physics-dt must divide the 0.02 s control period", file=sys.stderr)
+            raise UserError(f"no {name} in {args.export_dir} (run export_policy.py first)")
+    for flag, path in (("--out", args.out or os.path.join(args.export_dir, "sim2sim.json")),
+                       ("--video", args.video)):
+        problem = None if path is None else evaluate.output_problem(path, folder=False)
+        if problem:
+            raise UserError(f"{flag}: {problem}")
+    if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UserError("--viewer needs a display (none here); use --video instead")
+    try:
+        policy = NumpyPolicy(os.path.join(args.export_dir, "policy.npz"),
+                             os.path.join(args.export_dir, "policy.json"))
+        check_robot(policy.manifest, args.protocol, args.terrain)
+    except ValueError as error:  # ExportFileError included
+        raise UserError(str(error)) from None
+    return policy
+
+
+def main(argv=None) -> int:
+    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    try:
+        validate(args)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     open_viewer = None
     if args.viewer:
-        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            print("error: --viewer needs a display (none here); use --video instead",
-                  file=sys.stderr)
-            return 2
         import mujoco.viewer
 
         open_viewer = mujoco.viewer.launch_passive
-    try:
-        result = run(args.export_dir, args.protocol, args.terrain, args.difficulty,
-                     args.seconds, args.physics_dt, args.seed, open_viewer, args.command,
-                     args.axis)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    result = run(args.export_dir, args.protocol, args.terrain, args.difficulty, args.seconds,
+                 args.physics_dt, args.seed, open_viewer, args.command, args.axis)
     records = result.pop("records")
     out = args.out or os.path.join(args.export_dir, "sim2sim.json")
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out, "w") as f:
         json.dump(result, f, indent=2)
     print(f"{summary(result)}; wrote {out}")
@@ -378,6 +430,7 @@ def main(argv=None) -> int:
         model, _, _ = full_contact_model(result["robot"], args.terrain, args.difficulty,
                                          args.physics_dt)
         env = types.SimpleNamespace(mj_model=model, trunk_body_id=model.body("trunk").id)
+        os.makedirs(os.path.dirname(os.path.abspath(args.video)), exist_ok=True)
         try:
             evaluate.render_video(env, records["qpos"], records["force"], args.video, 0.02)
             print(f"wrote {args.video}")
