@@ -89,7 +89,8 @@ class UserError(Exception):
 
 
 def validate(args: Args) -> Args:
-    """Everything that can be checked without reading files or building an env."""
+    """Everything that can be checked without reading files or building an env; all but the
+    terrain's name before the heavy imports."""
     if not args.policy:
         raise UserError("--policy: give at least one policy file")
     if args.protocol not in PROTOCOLS:
@@ -108,11 +109,6 @@ def validate(args: Args) -> Args:
     if args.terrain == "curriculum":
         raise UserError("--terrain: curriculum is the training map; evaluate on flat or one "
                         "tile type (rough_slope_up, stairs_up, discrete, ...)")
-    from envs.terrain import TILE_TYPES
-
-    if args.terrain not in ("flat",) + TILE_TYPES:
-        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; choose flat or one of "
-                        f"{', '.join(TILE_TYPES)}")
     if not 0.0 <= args.difficulty <= 1.0:
         raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
     if args.seeds < 1:
@@ -133,6 +129,11 @@ def validate(args: Args) -> Args:
     problem = output_problem(args.out_dir, folder=True)
     if problem:
         raise UserError(f"--out-dir: {problem}")
+    from envs.terrain import TILE_TYPES  # last: the heavy imports
+
+    if args.terrain not in ("flat",) + TILE_TYPES:
+        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; choose flat or one of "
+                        f"{', '.join(TILE_TYPES)}")
     return args
 
 
@@ -158,6 +159,20 @@ def output_problem(path: str, folder: bool) -> Optional[str]:
         return f"{parent} is not writable"
     return None
 
+
+def parse() -> Args:
+    import tyro
+
+    return tyro.cli(Args, description=__doc__.splitlines()[0])
+
+
+if __name__ == "__main__":  # a mistaken flag is refused before the heavy imports below (seconds)
+    ARGS = parse()
+    try:
+        validate(ARGS)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
 
 # Heavy imports after Args.
 import jax  # noqa: E402
@@ -863,10 +878,8 @@ def main(args: Args) -> dict:
     return result
 
 
-def cli() -> int:
-    import tyro
-
-    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+def cli(args: Optional[Args] = None) -> int:
+    args = parse() if args is None else args
     try:
         main(args)
     except UserError as error:
@@ -876,4 +889,4 @@ def cli() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    sys.exit(cli(ARGS))

@@ -35,23 +35,136 @@ import sys
 import types
 from typing import Annotated, Optional
 
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
 import tyro
 
-import evaluate
-from deploy.numpy_policy import NumpyPolicy
-from envs import a1_biped, aliengo, legged, rewards, terrain
+from deploy.numpy_policy import NumpyPolicy  # NumPy only
 
-MODULES = {"aliengo": aliengo, "a1_biped": a1_biped}
 # evaluate.py's protocols for each robot (less the attack, which needs a trained attacker and
 # the privileged observation) and its commands (vx, vy, yaw rate): the paper's test command for
 # the Aliengo, standing still on the hind legs for the biped.
 PROTOCOLS = {"aliengo": ("none", "continuous", "sudden"), "a1_biped": ("none", "biped-impulse")}
 DEFAULT_COMMAND = {"aliengo": (1.0, 0.0, 0.0), "a1_biped": (0.0, 0.0, 0.0)}
 AXES = ("x", "y")  # biped-impulse: along the heading frame's x or y
+
+
+@dataclasses.dataclass
+class Args:
+    export_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="EXPORT_DIR")]
+    """folder with export_policy.py's policy.npz and policy.json"""
+    protocol: str = "none"
+    """aliengo: none, continuous, sudden; a1_biped: none, biped-impulse"""
+    axis: str = "x"
+    """biped-impulse: push along the heading frame's x or y"""
+    command: Optional[tuple[float, float, float]] = None
+    """VX VY YAW_RATE, m/s, m/s, rad/s; default 1 0 0 (aliengo), 0 0 0 (a1_biped)"""
+    terrain: str = "flat"
+    """flat or a tile type, e.g. stairs_up (a1_biped: flat only)"""
+    difficulty: float = 0.5
+    """terrain difficulty in [0, 1]"""
+    seconds: float = 20.0
+    """episode length, s (at least one 0.02 s control step)"""
+    physics_dt: float = 0.002
+    """physics step, s; must divide the 0.02 s control period"""
+    seed: int = 0
+    """seed of the force schedule"""
+    out: Optional[str] = None
+    """metrics JSON (default: export_dir/sim2sim.json); missing folders are created"""
+    video: Optional[str] = None
+    """MP4 path, where OpenGL rendering works"""
+    viewer: bool = False
+    """live mujoco.viewer (needs a display)"""
+
+
+class UserError(Exception):
+    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+def check_robot(manifest: dict, protocol: str, terrain_name: str) -> None:
+    """ValueError (one line) for a protocol or terrain the policy's robot does not run."""
+    robot = manifest["robot"]
+    if robot not in PROTOCOLS:
+        raise ValueError(f"sim2sim runs aliengo and a1_biped policies; this one is for {robot}")
+    if protocol not in PROTOCOLS[robot]:
+        raise ValueError(f"--protocol: {protocol} does not apply to the {robot} policy; "
+                         f"choose one of {', '.join(PROTOCOLS[robot])}")
+    if robot == "a1_biped" and terrain_name != "flat":
+        raise ValueError(f"--terrain: the A1 biped runs on flat ground only, got {terrain_name}")
+
+
+def out_path(args: Args) -> str:
+    return os.path.join(args.export_dir, "sim2sim.json") if args.out is None else args.out
+
+
+def validate(args: Args) -> NumpyPolicy:
+    """Every flag and the exported files, before any simulation: the policy, or UserError.
+    The flags are checked before the heavy imports (about 2 s), names and files after them."""
+    protocols = tuple(dict.fromkeys(p for ps in PROTOCOLS.values() for p in ps))
+    if args.protocol not in protocols:
+        raise UserError(f"--protocol: unknown protocol {args.protocol!r}; choose one of "
+                        f"{', '.join(protocols)}")
+    if args.axis not in AXES:
+        raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
+    if args.command is not None and not all(math.isfinite(c) for c in args.command):
+        raise UserError(f"--command: VX VY YAW_RATE must be finite, got "
+                        f"{' '.join(str(c) for c in args.command)}")
+    if not 0.0 <= args.difficulty <= 1.0:
+        raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
+    if not 0.02 <= args.seconds < math.inf:
+        raise UserError(f"--seconds: must be finite and at least one control step (0.02 s), "
+                        f"got {args.seconds}")
+    if not (0.0 < args.physics_dt <= 0.02
+            and abs(0.02 / args.physics_dt - round(0.02 / args.physics_dt)) < 1e-6):
+        raise UserError(f"--physics-dt: must divide the 0.02 s control period, got "
+                        f"{args.physics_dt}")
+    if not 0 <= args.seed < 2**32:
+        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    if not os.path.isdir(args.export_dir):
+        raise UserError(f"{args.export_dir} is not a folder (run export_policy.py first)")
+    for name in ("policy.npz", "policy.json"):
+        if not os.path.isfile(os.path.join(args.export_dir, name)):
+            raise UserError(f"no {name} in {args.export_dir} (run export_policy.py first)")
+    import evaluate  # the heavy imports, for the names and files below
+    from envs import terrain
+
+    if args.terrain not in ("flat",) + terrain.TILE_TYPES:
+        raise UserError(f"--terrain: choose flat or one of {', '.join(terrain.TILE_TYPES)}")
+    for flag, path in (("--out", out_path(args)), ("--video", args.video)):
+        problem = None if path is None else evaluate.output_problem(path, folder=False)
+        if problem:
+            raise UserError(f"{flag}: {problem}")
+    if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UserError("--viewer needs a display (none here); use --video instead")
+    try:
+        policy = NumpyPolicy(os.path.join(args.export_dir, "policy.npz"),
+                             os.path.join(args.export_dir, "policy.json"))
+        check_robot(policy.manifest, args.protocol, args.terrain)
+    except ValueError as error:  # ExportFileError included
+        raise UserError(str(error)) from None
+    return policy
+
+
+def parse(argv=None) -> Args:
+    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+
+
+if __name__ == "__main__":  # a mistake is refused before the heavy imports below (seconds)
+    ARGS = parse()
+    try:
+        validate(ARGS)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+
+# Heavy imports after the checks.
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import evaluate  # noqa: E402
+from envs import a1_biped, aliengo, legged, rewards, terrain  # noqa: E402
+
+MODULES = {"aliengo": aliengo, "a1_biped": a1_biped}
 
 
 def full_contact_model(robot: str, terrain_name: str = "flat", difficulty: float = 0.5,
@@ -317,97 +430,9 @@ def summary(result: dict) -> str:
     return line
 
 
-@dataclasses.dataclass
-class Args:
-    export_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="EXPORT_DIR")]
-    """folder with export_policy.py's policy.npz and policy.json"""
-    protocol: str = "none"
-    """aliengo: none, continuous, sudden; a1_biped: none, biped-impulse"""
-    axis: str = "x"
-    """biped-impulse: push along the heading frame's x or y"""
-    command: Optional[tuple[float, float, float]] = None
-    """VX VY YAW_RATE, m/s, m/s, rad/s; default 1 0 0 (aliengo), 0 0 0 (a1_biped)"""
-    terrain: str = "flat"
-    """flat or a tile type, e.g. stairs_up (a1_biped: flat only)"""
-    difficulty: float = 0.5
-    """terrain difficulty in [0, 1]"""
-    seconds: float = 20.0
-    """episode length, s (at least one 0.02 s control step)"""
-    physics_dt: float = 0.002
-    """physics step, s; must divide the 0.02 s control period"""
-    seed: int = 0
-    """seed of the force schedule"""
-    out: Optional[str] = None
-    """metrics JSON (default: export_dir/sim2sim.json); missing folders are created"""
-    video: Optional[str] = None
-    """MP4 path, where OpenGL rendering works"""
-    viewer: bool = False
-    """live mujoco.viewer (needs a display)"""
-
-
-class UserError(Exception):
-    """A bad flag or file: reported as one line, exit code 2, no traceback."""
-
-
-def check_robot(manifest: dict, protocol: str, terrain_name: str) -> None:
-    """ValueError (one line) for a protocol or terrain the policy's robot does not run."""
-    robot = manifest["robot"]
-    if robot not in MODULES:
-        raise ValueError(f"sim2sim runs aliengo and a1_biped policies; this one is for {robot}")
-    if protocol not in PROTOCOLS[robot]:
-        raise ValueError(f"--protocol: {protocol} does not apply to the {robot} policy; "
-                         f"choose one of {', '.join(PROTOCOLS[robot])}")
-    if robot == "a1_biped" and terrain_name != "flat":
-        raise ValueError(f"--terrain: the A1 biped runs on flat ground only, got {terrain_name}")
-
-
-def validate(args: Args) -> NumpyPolicy:
-    """Every flag and the exported files, before any simulation: the policy, or UserError."""
-    protocols = tuple(dict.fromkeys(p for ps in PROTOCOLS.values() for p in ps))
-    if args.protocol not in protocols:
-        raise UserError(f"--protocol: unknown protocol {args.protocol!r}; choose one of "
-                        f"{', '.join(protocols)}")
-    if args.axis not in AXES:
-        raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
-    if args.command is not None and not all(math.isfinite(c) for c in args.command):
-        raise UserError(f"--command: VX VY YAW_RATE must be finite, got "
-                        f"{' '.join(str(c) for c in args.command)}")
-    if args.terrain not in ("flat",) + terrain.TILE_TYPES:
-        raise UserError(f"--terrain: choose flat or one of {', '.join(terrain.TILE_TYPES)}")
-    if not 0.0 <= args.difficulty <= 1.0:
-        raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
-    if not 0.02 <= args.seconds < math.inf:
-        raise UserError(f"--seconds: must be finite and at least one control step (0.02 s), "
-                        f"got {args.seconds}")
-    if not (0.0 < args.physics_dt <= 0.02
-            and abs(0.02 / args.physics_dt - round(0.02 / args.physics_dt)) < 1e-6):
-        raise UserError(f"--physics-dt: must divide the 0.02 s control period, got "
-                        f"{args.physics_dt}")
-    if not 0 <= args.seed < 2**32:
-        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
-    if not os.path.isdir(args.export_dir):
-        raise UserError(f"{args.export_dir} is not a folder (run export_policy.py first)")
-    for name in ("policy.npz", "policy.json"):
-        if not os.path.isfile(os.path.join(args.export_dir, name)):
-            raise UserError(f"no {name} in {args.export_dir} (run export_policy.py first)")
-    for flag, path in (("--out", args.out or os.path.join(args.export_dir, "sim2sim.json")),
-                       ("--video", args.video)):
-        problem = None if path is None else evaluate.output_problem(path, folder=False)
-        if problem:
-            raise UserError(f"{flag}: {problem}")
-    if args.viewer and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise UserError("--viewer needs a display (none here); use --video instead")
-    try:
-        policy = NumpyPolicy(os.path.join(args.export_dir, "policy.npz"),
-                             os.path.join(args.export_dir, "policy.json"))
-        check_robot(policy.manifest, args.protocol, args.terrain)
-    except ValueError as error:  # ExportFileError included
-        raise UserError(str(error)) from None
-    return policy
-
-
-def main(argv=None) -> int:
-    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+def main(argv=None, args: Optional[Args] = None) -> int:
+    """Runs and writes the metrics (args, if given, instead of parsing argv): exit code."""
+    args = parse(argv) if args is None else args
     try:
         validate(args)
     except UserError as error:
@@ -421,7 +446,7 @@ def main(argv=None) -> int:
     result = run(args.export_dir, args.protocol, args.terrain, args.difficulty, args.seconds,
                  args.physics_dt, args.seed, open_viewer, args.command, args.axis)
     records = result.pop("records")
-    out = args.out or os.path.join(args.export_dir, "sim2sim.json")
+    out = out_path(args)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     with open(out, "w") as f:
         json.dump(result, f, indent=2)
@@ -440,4 +465,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(args=ARGS))

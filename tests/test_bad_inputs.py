@@ -1,0 +1,491 @@
+"""Every user mistake is one clear line, before any work starts: {count} mistaken inputs to
+evaluate.py, sim2sim.py, export_policy.py and deploy/numpy_policy.py (numbers, paths, malformed
+files, unknown flags), each run as its own process. Each must exit with code 2 without a
+traceback and write nothing; a mistake the program itself catches is exactly one stderr line
+`error: ...` holding the expected words (and the file's name, for a file), while tyro's own
+parse errors (a flag it does not know, a value of the wrong type) keep tyro's format.
+
+The cases run in parallel once per module (a process each, about 2 s of imports) and each is
+reported as its own test; malformed files are built in a temporary folder from a valid one.
+"""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OBS_SIZE, HIDDEN, PRIVILEGED_SIZE = 270, 8, 260
+ACTOR = "actor['params']"
+DISTURBER = "disturber['params']"
+
+
+# ---------------------------------------------------------------------------------------------
+# valid files, and the malformed ones made from them
+# ---------------------------------------------------------------------------------------------
+
+
+def policy_arrays() -> dict:
+    """A small aliengo policy in the training scripts' policy.npz format (random weights), with
+    the __meta__ entries export_policy.py needs."""
+    rng = np.random.default_rng(0)
+    arrays = {
+        f"{ACTOR}['MLP_0']['Dense_0']['kernel']": 0.05 * rng.standard_normal((OBS_SIZE, HIDDEN)),
+        f"{ACTOR}['MLP_0']['Dense_0']['bias']": np.zeros(HIDDEN),
+        f"{ACTOR}['MLP_0']['Dense_1']['kernel']": 0.05 * rng.standard_normal((HIDDEN, 12)),
+        f"{ACTOR}['MLP_0']['Dense_1']['bias']": np.zeros(12),
+        f"{ACTOR}['log_std']": np.full(12, np.log(0.5)),
+        "obs_mean": np.zeros(OBS_SIZE), "obs_var": np.ones(OBS_SIZE),
+    }
+    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
+    arrays["__meta__"] = np.array(json.dumps(policy_meta()))
+    return arrays
+
+
+def policy_meta(**changes) -> dict:
+    meta = {"script": "test", "robot": "aliengo", "iteration": 0, "actor_hidden": [HIDDEN],
+            "obs_size": OBS_SIZE, "action_size": 12, "history_length": 6,
+            "action_scale": 0.5, "control_dt": 0.02}
+    meta.update(changes)
+    return {k: v for k, v in meta.items() if v is not None}
+
+
+def attacker_arrays() -> dict:
+    """An aliengo attacker in attack_disturber.py's attacker.npz format (zero weights)."""
+    arrays = {
+        f"{DISTURBER}['MLP_0']['Dense_0']['kernel']": np.zeros((PRIVILEGED_SIZE, 4), np.float32),
+        f"{DISTURBER}['MLP_0']['Dense_0']['bias']": np.zeros(4, np.float32),
+        f"{DISTURBER}['MLP_0']['Dense_1']['kernel']": np.zeros((4, 3), np.float32),
+        f"{DISTURBER}['MLP_0']['Dense_1']['bias']": np.zeros(3, np.float32),
+        f"{DISTURBER}['log_std']": np.zeros(3, np.float32),
+        "privileged_mean": np.zeros(PRIVILEGED_SIZE, np.float32),
+        "privileged_var": np.ones(PRIVILEGED_SIZE, np.float32),
+    }
+    arrays["__meta__"] = np.array(json.dumps({"robot": "aliengo", "max_force": 100.0}))
+    return arrays
+
+
+def changed(arrays: dict, **changes) -> dict:
+    """arrays with entries replaced (or removed, for None); keys given as short names."""
+    names = {"kernel0": f"{ACTOR}['MLP_0']['Dense_0']['kernel']",
+             "bias0": f"{ACTOR}['MLP_0']['Dense_0']['bias']",
+             "kernel1": f"{ACTOR}['MLP_0']['Dense_1']['kernel']",
+             "bias1": f"{ACTOR}['MLP_0']['Dense_1']['bias']",
+             "log_std": f"{ACTOR}['log_std']", "meta": "__meta__"}
+    out = dict(arrays)
+    for short, value in changes.items():
+        key = names.get(short, short)
+        if value is None:
+            out.pop(key)
+        else:
+            out[key] = value
+    return out
+
+
+def with_nan(array, value=np.nan):
+    array = array.copy()
+    array.flat[3] = value
+    return array
+
+
+def bad_policies(good: dict) -> dict:
+    """name -> (arrays to np.savez, or bytes to write as the file; the words the error must
+    hold). Each one mistake in an otherwise valid policy file."""
+    k0, m = good[f"{ACTOR}['MLP_0']['Dense_0']['kernel']"], good["obs_mean"]
+    return {
+        "text": (b"not an npz at all\n", "not a .npz archive"),
+        "empty": (b"", "not a .npz archive"),
+        "npy": ("npy", "not a .npz archive"),
+        "truncated": ("truncated", "not a .npz archive"),
+        "corrupt": ("corrupt", "not a readable .npz"),
+        "no_meta": (changed(good, meta=None), "no __meta__ entry"),
+        "meta_not_json": (changed(good, meta=np.array("{robot: aliengo")), "__meta__ is not JSON"),
+        "meta_list": (changed(good, meta=np.array(json.dumps(["aliengo"]))),
+                      "__meta__ is not a JSON object"),
+        "meta_number": (changed(good, meta=np.arange(3.0)), "__meta__ is not a JSON string"),
+        "unknown_robot": (changed(good, meta=np.array(json.dumps(policy_meta(robot="cheetah")))),
+                          "unknown robot 'cheetah'"),
+        "no_obs_var": (changed(good, obs_var=None), "'obs_var' is missing"),
+        "no_log_std": (changed(good, log_std=None), "['log_std']\" is missing"),
+        "no_bias1": (changed(good, bias1=None), "Dense_1 bias is missing"),
+        "no_layers": ({k: v for k, v in good.items() if "Dense" not in k}, "no policy network"),
+        "text_kernel": (changed(good, kernel0=np.full(k0.shape, "x")), "is not numeric"),
+        "pickled": (changed(good, obs_mean=np.array([object()] * OBS_SIZE, dtype=object)),
+                    "is a pickled object"),
+        "nan_kernel": (changed(good, kernel0=with_nan(k0)), "NaN or infinite"),
+        "inf_mean": (changed(good, obs_mean=with_nan(m, np.inf)), "NaN or infinite"),
+        "nan_log_std": (changed(good, log_std=np.full(12, np.nan, np.float32)), "NaN or infinite"),
+        "kernel_3d": (changed(good, kernel0=k0[None]), "expected 2 dimensions"),
+        "short_mean": (changed(good, obs_mean=m[:-1]), "obs_mean has shape (269,)"),
+        "bias_shape": (changed(good, bias0=np.zeros(HIDDEN + 1, np.float32)), "bias has shape"),
+        "no_chain": (changed(good, kernel1=np.zeros((HIDDEN + 2, 12), np.float32)),
+                     "do not chain"),
+        "negative_var": (changed(good, obs_var=-np.ones(OBS_SIZE, np.float32)),
+                         "negative variances"),
+    }
+
+
+def write_file(path: str, content, good: dict) -> str:
+    if isinstance(content, bytes):
+        with open(path, "wb") as f:
+            f.write(content)
+    elif content == "npy":
+        with open(path, "wb") as f:
+            np.save(f, good["obs_mean"])
+    elif content == "truncated":
+        np.savez(path, **good)
+        data = open(path, "rb").read()
+        with open(path, "wb") as f:
+            f.write(data[: len(data) // 2])
+    elif content == "corrupt":  # a zip whose members' bytes are damaged (CRC errors)
+        np.savez(path, **good)
+        data = bytearray(open(path, "rb").read())
+        data[200:len(data) // 2] = b"\xff" * (len(data) // 2 - 200)
+        with open(path, "wb") as f:
+            f.write(bytes(data))
+    else:
+        np.savez(path, **content)  # allow_pickle stays on for writing the "pickled" case
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The valid files, the malformed ones, and an empty working folder per case."""
+    root = tmp_path_factory.mktemp("bad_inputs")
+    import export_policy  # imports JAX: here, not at collection
+
+    good = policy_arrays()
+    (root / "good").mkdir()
+    np.savez(root / "good" / "policy.npz", **good)
+    export_policy.export(str(root / "good" / "policy.npz"), str(root / "good" / "export"))
+    np.savez(root / "attacker.npz", **attacker_arrays())
+    (root / "a_file.txt").write_text("a file, not a folder\n")
+    (root / "bad").mkdir()
+    for name, (content, _) in bad_policies(good).items():
+        write_file(str(root / "bad" / f"{name}.npz"), content, good)
+    # malformed exports: a copy of the good one with one file changed
+    with open(root / "good" / "export" / "policy.json") as f:
+        manifest = json.load(f)
+    with np.load(root / "good" / "export" / "policy.npz") as data:
+        exported = {k: data[k] for k in data.files}
+    exports = {
+        "npz_text": ("policy.npz", b"garbage"),
+        "npz_nan": ("policy.npz", dict(exported, layer_0_kernel=with_nan(exported["layer_0_kernel"]))),
+        "npz_no_var": ("policy.npz", {k: v for k, v in exported.items() if k != "obs_var"}),
+        "npz_pickled": ("policy.npz", dict(exported, obs_var=np.array([None] * 270, object))),
+        "npz_no_chain": ("policy.npz", dict(exported, layer_1_kernel=np.zeros((3, 12)))),
+        "json_text": ("policy.json", b"{not json"),
+        "json_list": ("policy.json", b"[1, 2, 3]"),
+        "json_no_action": ("policy.json", {k: v for k, v in manifest.items() if k != "action"}),
+        "json_nan_kp": ("policy.json", dict(manifest, pd=dict(manifest["pd"], kp=float("nan")))),
+        "json_history": ("policy.json", dict(manifest, observation=dict(
+            manifest["observation"], history_length=5))),
+        "no_json": ("policy.json", "remove"),
+    }
+    for name, (which, content) in exports.items():
+        folder = root / "bad_export" / name
+        shutil.copytree(root / "good" / "export", folder)
+        target = folder / which
+        if content == "remove":
+            target.unlink()
+        elif isinstance(content, bytes):
+            target.write_bytes(content)
+        elif which == "policy.json":
+            target.write_text(json.dumps(content))  # NaN written as NaN: json reads it back
+        else:
+            np.savez(target, **content)
+    for name, arrays in {
+        "attacker_nan": dict(attacker_arrays(), privileged_mean=with_nan(
+            np.zeros(PRIVILEGED_SIZE, np.float32))),
+        "attacker_no_meta_force": changed(attacker_arrays(), meta=np.array(json.dumps(
+            {"robot": "aliengo"}))),
+        "attacker_bad_force": changed(attacker_arrays(), meta=np.array(json.dumps(
+            {"robot": "aliengo", "max_force": -5}))),
+        "attacker_no_layers": {k: v for k, v in attacker_arrays().items() if "Dense" not in k},
+    }.items():
+        np.savez(root / f"{name}.npz", **arrays)
+    export_only = policy_arrays()
+    for name, meta in {"meta_no_history": policy_meta(history_length=None),
+                       "meta_history_5": policy_meta(history_length=5),
+                       "meta_bad_dt": policy_meta(control_dt="fast")}.items():
+        np.savez(root / "bad" / f"{name}.npz", **changed(export_only, meta=np.array(json.dumps(meta))))
+    (root / "work").mkdir()
+    return root
+
+
+# ---------------------------------------------------------------------------------------------
+# the cases: (program, arguments, the words of the one-line error, or None for tyro's own)
+# ---------------------------------------------------------------------------------------------
+
+EVALUATE, SIM2SIM, EXPORT, DEPLOY = ("evaluate.py", "sim2sim.py", "export_policy.py",
+                                     "deploy/numpy_policy.py")
+GOOD = ["--policy", "{f}/good/policy.npz", "--out-dir", "{w}/out"]
+EXPORT_DIR = "{f}/good/export"
+TYRO = None
+
+
+def evaluate_cases() -> dict:
+    cases = {f"evaluate-{flag}-{value}": (EVALUATE, GOOD + [f"--{flag}", value], words)
+             for flag, value, words in [
+                 ("command-vx", "nan", "--command-vx: must be a finite"),
+                 ("command-vx", "inf", "--command-vx: must be a finite"),
+                 ("command-vx", "-inf", "--command-vx: must be a finite"),
+                 ("episode-s", "nan", "--episode-s: must be finite"),
+                 ("episode-s", "inf", "--episode-s: must be finite"),
+                 ("episode-s", "0", "--episode-s"),
+                 ("episode-s", "-1", "--episode-s"),
+                 ("episode-s", "0.01", "at least one control step"),
+                 ("difficulty", "nan", "--difficulty: must be in [0, 1]"),
+                 ("difficulty", "1.5", "--difficulty: must be in [0, 1]"),
+                 ("difficulty", "-0.1", "--difficulty: must be in [0, 1]"),
+                 ("seeds", "0", "--seeds: must be >= 1"),
+                 ("seeds", "-3", "--seeds: must be >= 1"),
+                 ("seed", "-1", "--seed: must be in [0, 2^32)"),
+                 ("seed", str(2**32), "--seed: must be in [0, 2^32)"),
+                 ("protocol", "gentle", "--protocol: unknown protocol"),
+                 ("axis", "z", "--axis"),
+                 ("terrain", "lava", "--terrain: unknown terrain 'lava'"),
+                 ("terrain", "curriculum", "--terrain: curriculum is the training map"),
+                 ("labels", "", "--labels: a label is empty"),
+                 ("attacker", "{f}/attacker.npz", "--attacker: only used with --protocol attack"),
+                 ("out-dir", "{f}/a_file.txt", "a_file.txt is a file, not a folder"),
+                 ("out-dir", "{f}/a_file.txt/sub", "a_file.txt is a file, not a folder"),
+                 ("out-dir", "", "--out-dir: the path is empty"),
+                 # tyro's own parse errors
+                 ("seeds", "1.5", TYRO), ("seeds", "many", TYRO), ("episode-s", "long", TYRO),
+                 ("randomise", "yes", TYRO),
+             ]}
+    cases["evaluate-labels-count"] = (EVALUATE, GOOD + ["--labels", "a", "b"], "2 labels for 1")
+    cases["evaluate-no-policy"] = (EVALUATE, ["--out-dir", "{w}/out"], "--policy: give at least")
+    cases["evaluate-unknown-flag"] = (EVALUATE, GOOD + ["--bogus", "1"], TYRO)
+    cases["evaluate-missing-value"] = (EVALUATE, GOOD + ["--command-vx"], TYRO)
+    cases["evaluate-policy-folder"] = (EVALUATE, ["--policy", "{f}/good", "--out-dir", "{w}/o"],
+                                       "good is a folder, not a policy file")
+    cases["evaluate-policy-missing"] = (EVALUATE, ["--policy", "{f}/nope.npz", "--out-dir",
+                                                   "{w}/o"], "no policy file at {f}/nope.npz")
+    for name, (_, words) in bad_policies(policy_arrays()).items():
+        cases[f"evaluate-policy-{name}"] = (
+            EVALUATE, ["--policy", f"{{f}}/bad/{name}.npz", "--out-dir", "{w}/out"], words)
+    for name, words in [("attacker_nan", "NaN or infinite"),
+                        ("attacker_no_meta_force", "lacks max_force"),
+                        ("attacker_bad_force", "max_force must be a positive number"),
+                        ("attacker_no_layers", "no attacker network"),
+                        ("good/policy", "has no attacker network")]:
+        cases[f"evaluate-attacker-{name.replace('/', '-')}"] = (
+            EVALUATE, GOOD + ["--protocol", "attack", "--attacker", f"{{f}}/{name}.npz"], words)
+    return cases
+
+
+def sim2sim_cases() -> dict:
+    out = ["--out", "{w}/m.json"]
+    cases = {f"sim2sim-{flag}-{'_'.join(values)}": (SIM2SIM, [EXPORT_DIR, *out, f"--{flag}",
+                                                              *values], words)
+             for flag, values, words in [
+                 ("seconds", ["nan"], "--seconds: must be finite"),
+                 ("seconds", ["inf"], "--seconds: must be finite"),
+                 ("seconds", ["0"], "--seconds"),
+                 ("seconds", ["-1"], "--seconds"),
+                 ("physics-dt", ["0"], "--physics-dt: must divide"),
+                 ("physics-dt", ["nan"], "--physics-dt: must divide"),
+                 ("physics-dt", ["inf"], "--physics-dt: must divide"),
+                 ("physics-dt", ["-0.002"], "--physics-dt: must divide"),
+                 ("physics-dt", ["0.003"], "--physics-dt: must divide"),
+                 ("physics-dt", ["0.04"], "--physics-dt: must divide"),
+                 ("difficulty", ["nan"], "--difficulty: must be in [0, 1]"),
+                 ("difficulty", ["2"], "--difficulty: must be in [0, 1]"),
+                 ("command", ["1", "nan", "0"], "--command: VX VY YAW_RATE must be finite"),
+                 ("command", ["inf", "0", "0"], "--command: VX VY YAW_RATE must be finite"),
+                 ("seed", ["-5"], "--seed: must be in [0, 2^32)"),
+                 ("protocol", ["gentle"], "--protocol: unknown protocol"),
+                 ("protocol", ["biped-impulse"], "does not apply to the aliengo policy"),
+                 ("axis", ["z"], "--axis"),
+                 ("terrain", ["lava"], "--terrain: choose flat or one of"),
+                 ("terrain", ["curriculum"], "--terrain: choose flat or one of"),
+                 ("viewer", [], "--viewer needs a display"),
+                 ("video", ["{f}/a_file.txt/v.mp4"], "--video: {f}/a_file.txt is a file"),
+                 ("video", ["{f}/good"], "--video: {f}/good is a folder, not a file"),
+                 # tyro's own parse errors
+                 ("command", ["1", "2"], TYRO), ("seconds", ["long"], TYRO),
+                 ("bogus", ["1"], TYRO), ("seed", ["1.5"], TYRO),
+             ]}
+    cases.update({
+        "sim2sim-no-export-dir": (SIM2SIM, [], TYRO),
+        "sim2sim-export-missing": (SIM2SIM, ["{f}/nope", *out], "{f}/nope is not a folder"),
+        "sim2sim-export-is-file": (SIM2SIM, ["{f}/a_file.txt", *out], "is not a folder"),
+        "sim2sim-export-empty": (SIM2SIM, ["{w}", *out], "no policy.npz in"),
+        "sim2sim-out-under-file": (SIM2SIM, [EXPORT_DIR, "--out", "{f}/a_file.txt/m.json"],
+                                   "--out: {f}/a_file.txt is a file, not a folder"),
+        "sim2sim-out-is-folder": (SIM2SIM, [EXPORT_DIR, "--out", "{f}/good"],
+                                  "--out: {f}/good is a folder, not a file"),
+        "sim2sim-out-empty": (SIM2SIM, [EXPORT_DIR, "--out", ""], "--out: the path is empty"),
+    })
+    for name, words in [("npz_text", "policy.npz is not a .npz archive"),
+                        ("npz_nan", "policy.npz: array 'layer_0_kernel' holds NaN"),
+                        ("npz_no_var", "policy.npz: obs_mean or obs_var is missing"),
+                        ("npz_pickled", "policy.npz: entry 'obs_var' is a pickled object"),
+                        ("npz_no_chain", "do not chain"),
+                        ("json_text", "policy.json is not JSON"),
+                        ("json_list", "policy.json is not a JSON object"),
+                        ("json_no_action", "policy.json: action.clip is missing"),
+                        ("json_nan_kp", "policy.json: pd.kp must be a finite positive number"),
+                        ("json_history", "says 225 (5 frames of 45)"),
+                        ("no_json", "no policy.json in")]:
+        cases[f"sim2sim-export-{name}"] = (SIM2SIM, [f"{{f}}/bad_export/{name}", *out], words)
+    return cases
+
+
+def export_cases() -> dict:
+    out = ["--out-dir", "{w}/export"]
+    cases = {
+        "export-no-policy": (EXPORT, [], TYRO),
+        "export-two-policies": (EXPORT, ["{f}/good/policy.npz", "{f}/good/policy.npz"], TYRO),
+        "export-unknown-flag": (EXPORT, ["{f}/good/policy.npz", *out, "--out", "x"], TYRO),
+        "export-missing": (EXPORT, ["{f}/nope.npz", *out], "no policy file at {f}/nope.npz"),
+        "export-folder": (EXPORT, ["{f}/good", *out], "{f}/good is a folder, not a policy"),
+        "export-out-is-file": (EXPORT, ["{f}/good/policy.npz", "--out-dir", "{f}/a_file.txt"],
+                               "--out-dir: {f}/a_file.txt is a file, not a folder"),
+        "export-out-under-file": (EXPORT, ["{f}/good/policy.npz", "--out-dir",
+                                           "{f}/a_file.txt/x/y"], "a_file.txt is a file"),
+        "export-out-empty": (EXPORT, ["{f}/good/policy.npz", "--out-dir", ""], "path is empty"),
+        "export-over-its-input": (EXPORT, ["{f}/good/policy.npz", "--out-dir", "{f}/good"],
+                                  "would overwrite the policy being exported"),
+        "export-meta-no-history": (EXPORT, ["{f}/bad/meta_no_history.npz", *out],
+                                   "__meta__ history_length must be a positive number"),
+        "export-meta-history-5": (EXPORT, ["{f}/bad/meta_history_5.npz", *out],
+                                  "its __meta__ says 225 (5 frames of 45)"),
+        "export-meta-bad-dt": (EXPORT, ["{f}/bad/meta_bad_dt.npz", *out],
+                               "__meta__ control_dt must be a positive number, got 'fast'"),
+    }
+    words = {name: w for name, (_, w) in bad_policies(policy_arrays()).items()}
+    for name in ("text", "truncated", "no_meta", "meta_not_json", "meta_list", "no_log_std",
+                 "text_kernel", "pickled", "nan_kernel", "short_mean"):
+        cases[f"export-policy-{name}"] = (EXPORT, [f"{{f}}/bad/{name}.npz", *out], words[name])
+    return cases
+
+
+def deploy_cases() -> dict:
+    cases = {
+        "deploy-no-args": (DEPLOY, [], TYRO),
+        "deploy-unknown-flag": (DEPLOY, [EXPORT_DIR, "--bogus"], TYRO),
+        "deploy-extra-argument": (DEPLOY, [EXPORT_DIR, "more"], TYRO),
+        "deploy-steps-word": (DEPLOY, [EXPORT_DIR, "--steps", "many"], TYRO),
+        "deploy-steps-0": (DEPLOY, [EXPORT_DIR, "--steps", "0"], "--steps: must be in [1, 10^7]"),
+        "deploy-steps-negative": (DEPLOY, [EXPORT_DIR, "--steps", "-4"], "--steps: must be in"),
+        "deploy-missing": (DEPLOY, ["{f}/nope"], "{f}/nope is not a folder"),
+        "deploy-is-file": (DEPLOY, ["{f}/a_file.txt"], "a_file.txt is not a folder"),
+        "deploy-empty": (DEPLOY, ["{w}"], "no policy file at {w}/policy.npz"),
+    }
+    for name, words in [("npz_text", "is not a .npz archive"), ("npz_nan", "holds NaN"),
+                        ("npz_pickled", "is a pickled object"), ("json_text", "is not JSON"),
+                        ("json_nan_kp", "pd.kp must be a finite"), ("no_json", "no manifest at")]:
+        cases[f"deploy-export-{name}"] = (DEPLOY, [f"{{f}}/bad_export/{name}"], words)
+    return cases
+
+
+def readable_ids(cases: dict) -> dict:
+    """Case names usable as test ids and folder names: placeholders dropped, odd characters _."""
+    return {re.sub(r"[^A-Za-z0-9_.-]+", "_", name.replace("{f}/", "")): case
+            for name, case in cases.items()}
+
+
+CASES = readable_ids({**evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases()})
+__doc__ = __doc__.format(count=len(CASES))
+
+
+def tree(folder) -> dict:
+    """path -> (size, mtime) of every file and folder under folder."""
+    listing = {}
+    for parent, dirs, names in os.walk(folder):
+        for name in dirs + names:
+            path = os.path.join(parent, name)
+            stat = os.stat(path)
+            listing[path] = (stat.st_size, stat.st_mtime_ns)
+    return listing
+
+
+def run_case(name: str, root) -> dict:
+    program, arguments, words = CASES[name]
+    work = root / "work" / name
+    work.mkdir()
+    fill = {"f": str(root), "w": str(work)}
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env.update(TF_CPP_MIN_LOG_LEVEL="3", JAX_PLATFORMS="cpu", PYTHONPATH=REPO)
+    proc = subprocess.run([sys.executable, os.path.join(REPO, program),
+                           *[a.format(**fill) for a in arguments]],
+                          cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    return {"proc": proc, "words": None if words is None else words.format(**fill),
+            "left": os.listdir(work)}
+
+
+@pytest.fixture(scope="module")
+def results(files):
+    """Every case run once, in parallel; the files they read checked unchanged afterwards."""
+    work = str(files / "work")
+    before = {p: v for p, v in tree(files).items() if not p.startswith(work)}
+    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
+        done = dict(zip(CASES, pool.map(lambda name: run_case(name, files), CASES)))
+    after = {p: v for p, v in tree(files).items() if not p.startswith(work)}
+    assert after == before, "a case changed or wrote files beside its inputs"
+    return done
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_mistake_is_one_line_exit_2_and_writes_nothing(results, name):
+    result = results[name]
+    proc = result["proc"]
+    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    assert result["left"] == [], f"wrote {result['left']}"
+    if result["words"] is None:  # tyro's own message, its format
+        assert proc.stderr.strip() and not proc.stderr.startswith("error:"), proc.stderr
+        return
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    assert result["words"] in lines[0], lines[0]
+    assert "allow_pickle" not in lines[0]
+
+
+def test_the_cases_cover_each_program_and_kind():
+    programs = [program for program, _, _ in CASES.values()]
+    assert len(CASES) >= 50
+    assert all(programs.count(p) >= 9 for p in (EVALUATE, SIM2SIM, EXPORT, DEPLOY))
+    assert sum(words is TYRO for _, _, words in CASES.values()) >= 10
+
+
+def test_the_valid_inputs_the_cases_change_are_accepted(files, tmp_path):
+    """The mistakes are one change each to inputs that work: the good policy exports (into
+    folders created with their parents) and its export runs with deploy/numpy_policy.py."""
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3", JAX_PLATFORMS="cpu")
+    export = subprocess.run([sys.executable, os.path.join(REPO, EXPORT), f"{files}/good/policy.npz",
+                             "--out-dir", str(tmp_path / "new" / "export")],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert export.returncode == 0, export.stderr
+    assert sorted(os.listdir(tmp_path / "new" / "export")) == ["policy.json", "policy.npz"]
+    deploy = subprocess.run([sys.executable, os.path.join(REPO, DEPLOY),
+                             str(tmp_path / "new" / "export"), "--steps", "10"],
+                            capture_output=True, text=True, timeout=300, env=env)
+    assert deploy.returncode == 0 and "270 observations -> 12 actions" in deploy.stdout, (
+        deploy.stderr)
+
+
+def test_an_unwritable_output_is_refused(tmp_path, monkeypatch):
+    """Root (as in CI containers) may write anywhere, so the permission is faked here."""
+    import evaluate
+    import export_policy
+
+    monkeypatch.setattr(os, "access", lambda path, mode: False)
+    assert evaluate.output_problem(str(tmp_path / "out"), folder=True) == (
+        f"{tmp_path} is not writable")
+    assert evaluate.output_problem(str(tmp_path), folder=True) == f"{tmp_path} is not writable"
+    assert export_policy.output_problem(str(tmp_path / "a" / "b")) == (
+        f"{tmp_path} is not writable")
+    monkeypatch.undo()
+    assert evaluate.output_problem(str(tmp_path / "new" / "out"), folder=True) is None
+    assert evaluate.output_problem(str(tmp_path / "new" / "m.json"), folder=False) is None
