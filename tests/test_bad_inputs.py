@@ -364,8 +364,7 @@ def export_cases() -> dict:
                                "__meta__ control_dt must be a positive number, got 'fast'"),
     }
     words = {name: w for name, (_, w) in bad_policies(policy_arrays()).items()}
-    for name in ("text", "truncated", "no_meta", "meta_not_json", "meta_list", "no_log_std",
-                 "text_kernel", "pickled", "nan_kernel", "short_mean"):
+    for name in ("text", "meta_not_json", "pickled", "nan_kernel"):  # the rest: evaluate's
         cases[f"export-policy-{name}"] = (EXPORT, [f"{{f}}/bad/{name}.npz", *out], words[name])
     return cases
 

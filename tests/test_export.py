@@ -74,3 +74,22 @@ def test_a_missing_or_foreign_file_is_one_clear_line(tmp_path):
                                 capture_output=True, text=True, timeout=120, cwd=REPO)
         assert result.returncode == 2
         assert result.stderr.startswith("error:") and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_failed_export_leaves_the_previous_one_whole(trained_like_policy, tmp_path,
+                                                       monkeypatch):
+    """The files are written to temporary files and renamed: a write that fails half-way (a
+    full disk, a kill) leaves the old export as it was and no temporary file behind."""
+    path = trained_like_policy[0]
+    export_policy.export(path, str(tmp_path))
+    before = {name: (tmp_path / name).read_bytes() for name in ("policy.npz", "policy.json")}
+
+    def half_written(f, **arrays):
+        f.write(b"PK\x03\x04 half an archive")
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(export_policy.np, "savez", half_written)
+    with pytest.raises(OSError, match="No space left"):
+        export_policy.export(path, str(tmp_path))
+    assert sorted(os.listdir(tmp_path)) == ["policy.json", "policy.npz"]
+    assert {name: (tmp_path / name).read_bytes() for name in before} == before
