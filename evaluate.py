@@ -160,10 +160,17 @@ def output_problem(path: str, folder: bool) -> Optional[str]:
     return None
 
 
-def parse() -> Args:
+def parse(argv: Optional[list[str]] = None) -> Args:
+    """The flags in argv (default sys.argv[1:]); tyro exits with code 2 on one it cannot parse."""
     import tyro
 
-    return tyro.cli(Args, description=__doc__.splitlines()[0])
+    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+
+
+def refused(error: UserError) -> int:
+    """A mistake as the command line reports it: one stderr line, exit code 2."""
+    print(f"error: {error}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":  # a mistaken flag is refused before the heavy imports below (seconds)
@@ -171,8 +178,7 @@ if __name__ == "__main__":  # a mistaken flag is refused before the heavy import
     try:
         validate(ARGS)
     except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(refused(error))
 
 # Heavy imports after Args.
 import jax  # noqa: E402
@@ -878,15 +884,16 @@ def main(args: Args) -> dict:
     return result
 
 
-def cli(args: Optional[Args] = None) -> int:
-    args = parse() if args is None else args
+def cli(argv: Optional[list[str]] = None, args: Optional[Args] = None) -> int:
+    """The command line: evaluates the flags in argv (default sys.argv[1:]; or args, already
+    parsed) and returns the exit code, 0, or 2 after one stderr line `error: ...`."""
+    args = parse(argv) if args is None else args
     try:
         main(args)
     except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return refused(error)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(cli(ARGS))
+    sys.exit(cli(args=ARGS))

@@ -179,7 +179,9 @@ def main(args: Args) -> None:
     print(f"wrote {npz_path} and {json_path}")
 
 
-def cli(argv=None) -> int:
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: the flags in argv (default sys.argv[1:]) -> exit code, 0, or 2 after
+    one stderr line `error: ...` (tyro exits 2 itself on a flag it cannot parse)."""
     args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
     try:
         main(args)

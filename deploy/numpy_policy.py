@@ -24,7 +24,7 @@ import os
 import sys
 import time
 import zipfile
-from typing import Annotated
+from typing import Annotated, Optional
 
 import numpy as np
 
@@ -213,8 +213,10 @@ def main(args: Args) -> None:
           f"({args.steps} timed)")
 
 
-def cli() -> int:
-    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: the flags in argv (default sys.argv[1:]) -> exit code, 0, or 2 after
+    one stderr line `error: ...` (tyro exits 2 itself on a flag it cannot parse)."""
+    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
     try:
         main(args)
     except UserError as error:

@@ -1,20 +1,28 @@
 """Every user mistake is one clear line, before any work starts: {count} mistaken inputs to
 evaluate.py, sim2sim.py, export_policy.py and deploy/numpy_policy.py (numbers, paths, malformed
-files, unknown flags), each run as its own process. Each must exit with code 2 without a
-traceback and write nothing; a mistake the program itself catches is exactly one stderr line
-`error: ...` holding the expected words (and the file's name, for a file), while tyro's own
-parse errors (a flag it does not know, a value of the wrong type) keep tyro's format.
+files, unknown flags). Each must exit with code 2 without a traceback and write nothing; a
+mistake the program itself catches is exactly one stderr line `error: ...` holding the expected
+words (and the file's name, for a file), while tyro's own parse errors (a flag it does not
+know, a value of the wrong type) keep tyro's format. The files a case reads stay unchanged.
 
-The cases run in parallel once per module (a process each, about 2 s of imports) and each is
-reported as its own test; malformed files are built in a temporary folder from a valid one.
+Each case calls the program's command-line entry (evaluate.cli, sim2sim.main, export_policy.cli,
+deploy.numpy_policy.cli, each taking argv) in this process, from an empty working folder of its
+own, with stdout and stderr captured at the file descriptors; a process would cost about 2 s of
+imports a case. Where a case gets past every check, the first step of real work (evaluate's
+env, sim2sim's simulation) raises instead of compiling or simulating. {scripts} of the cases also
+run the actual scripts as processes, for what only a process shows: the `__main__` paths (the
+checks before the heavy imports), the exit code and stderr of the interpreter itself.
+Malformed files are built once in a temporary folder from a valid one.
 """
 
+import importlib
 import json
 import os
 import re
 import shutil
 import subprocess
 import sys
+import warnings
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
@@ -395,7 +403,32 @@ def readable_ids(cases: dict) -> dict:
 
 
 CASES = readable_ids({**evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases()})
-__doc__ = __doc__.format(count=len(CASES))
+
+# The cases also run as processes of the scripts: two a program, two each of a number, a path,
+# a malformed file and a tyro parse error.
+SCRIPT_CASES = [
+    "evaluate-command-vx-nan",  # refused before evaluate.py's heavy imports
+    "evaluate-policy-nan_kernel",  # after them
+    "sim2sim-out-under-file",
+    "sim2sim-seed-1.5",
+    "export-out-is-file",
+    "export-policy-nan_kernel",
+    "deploy-steps-0",
+    "deploy-unknown-flag",
+]
+__doc__ = __doc__.format(count=len(CASES), scripts=len(SCRIPT_CASES))
+
+# program -> (module, its command-line entry: argv -> exit code)
+ENTRIES = {EVALUATE: ("evaluate", "cli"), SIM2SIM: ("sim2sim", "main"),
+           EXPORT: ("export_policy", "cli"), DEPLOY: ("deploy.numpy_policy", "cli")}
+# the first step of real work of the programs that have one (minutes of compiling, simulating)
+WORK = (("evaluate", "make_env"), ("sim2sim", "run"))
+# warnings Python does not print by default; any other would be a second stderr line
+SILENT_WARNINGS = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
+
+
+class StartedWork(AssertionError):
+    """A case got past every check of its program."""
 
 
 def tree(folder) -> dict:
@@ -409,7 +442,62 @@ def tree(folder) -> dict:
     return listing
 
 
-def run_case(name: str, root) -> dict:
+def inputs(root) -> dict:
+    """The tree of the files the cases read (the scripts' working folders left out)."""
+    work = str(root / "work")
+    return {p: v for p, v in tree(root).items() if not p.startswith(work)}
+
+
+def check(code, stdout: str, stderr: str, words, left: list) -> None:
+    """One case's outcome: exit code 2, no traceback, nothing written in its working folder,
+    and one `error: ...` line with the words (words None: tyro's own message, its format)."""
+    assert "Traceback" not in stderr + stdout, stderr
+    assert code == 2, (code, stdout, stderr)
+    assert left == [], f"wrote {left}"
+    if words is None:
+        assert stderr.strip() and not stderr.startswith("error:"), stderr
+        return
+    lines = stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
+    assert words in lines[0], lines[0]
+    assert "allow_pickle" not in lines[0]
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_a_mistake_is_one_line_exit_2_and_writes_nothing(files, name, tmp_path, monkeypatch,
+                                                         capfd):
+    program, arguments, words = CASES[name]
+    fill = {"f": str(files), "w": str(tmp_path)}
+    module, entry = ENTRIES[program]
+    entry = getattr(importlib.import_module(module), entry)  # imports JAX: not at collection
+
+    def started_work(*args, **kwargs):
+        raise StartedWork(f"{name} passed every check: {program} would start working")
+
+    for work_module, function in WORK:
+        monkeypatch.setattr(importlib.import_module(work_module), function, started_work)
+    monkeypatch.chdir(tmp_path)
+    for variable in ("DISPLAY", "WAYLAND_DISPLAY"):  # as a headless machine (--viewer)
+        monkeypatch.delenv(variable, raising=False)
+    environment, before = dict(os.environ), inputs(files)
+    capfd.readouterr()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with pytest.raises(SystemExit) as exited:  # as the scripts' `sys.exit(cli())`
+            sys.exit(entry([a.format(**fill) for a in arguments]))
+    stdout, stderr = capfd.readouterr()
+    check(exited.value.code, stdout, stderr, None if words is None else words.format(**fill),
+          os.listdir(tmp_path))
+    shown = [f"{w.category.__name__}: {w.message}" for w in caught
+             if not issubclass(w.category, SILENT_WARNINGS)]
+    assert shown == [], shown  # a script would print them: more stderr lines
+    assert inputs(files) == before, "the case changed or wrote files beside its inputs"
+    # what the next case would inherit (monkeypatch restores only what it changed itself)
+    assert os.getcwd() == str(tmp_path), "the case changed the working folder"
+    assert dict(os.environ) == environment, "the case changed the environment variables"
+
+
+def run_script(name: str, root) -> dict:
     program, arguments, words = CASES[name]
     work = root / "work" / name
     work.mkdir()
@@ -424,31 +512,21 @@ def run_case(name: str, root) -> dict:
 
 
 @pytest.fixture(scope="module")
-def results(files):
-    """Every case run once, in parallel; the files they read checked unchanged afterwards."""
-    work = str(files / "work")
-    before = {p: v for p, v in tree(files).items() if not p.startswith(work)}
+def script_results(files):
+    """SCRIPT_CASES run once, in parallel; the files they read checked unchanged afterwards."""
+    before = inputs(files)
     with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
-        done = dict(zip(CASES, pool.map(lambda name: run_case(name, files), CASES)))
-    after = {p: v for p, v in tree(files).items() if not p.startswith(work)}
-    assert after == before, "a case changed or wrote files beside its inputs"
+        done = dict(zip(SCRIPT_CASES, pool.map(lambda name: run_script(name, files),
+                                               SCRIPT_CASES)))
+    assert inputs(files) == before, "a script changed or wrote files beside its inputs"
     return done
 
 
-@pytest.mark.parametrize("name", list(CASES))
-def test_a_mistake_is_one_line_exit_2_and_writes_nothing(results, name):
-    result = results[name]
+@pytest.mark.parametrize("name", SCRIPT_CASES)
+def test_the_script_exits_2_with_one_line(script_results, name):
+    result = script_results[name]
     proc = result["proc"]
-    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    assert result["left"] == [], f"wrote {result['left']}"
-    if result["words"] is None:  # tyro's own message, its format
-        assert proc.stderr.strip() and not proc.stderr.startswith("error:"), proc.stderr
-        return
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
-    assert result["words"] in lines[0], lines[0]
-    assert "allow_pickle" not in lines[0]
+    check(proc.returncode, proc.stdout, proc.stderr, result["words"], result["left"])
 
 
 def test_the_cases_cover_each_program_and_kind():
@@ -456,6 +534,9 @@ def test_the_cases_cover_each_program_and_kind():
     assert len(CASES) >= 50
     assert all(programs.count(p) >= 9 for p in (EVALUATE, SIM2SIM, EXPORT, DEPLOY))
     assert sum(words is TYRO for _, _, words in CASES.values()) >= 10
+    scripts = [CASES[name] for name in SCRIPT_CASES]  # a KeyError: a renamed case
+    assert {program for program, _, _ in scripts} == set(ENTRIES)
+    assert any(words is TYRO for _, _, words in scripts)
 
 
 def test_the_valid_inputs_the_cases_change_are_accepted(files, tmp_path):
