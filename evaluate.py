@@ -89,7 +89,8 @@ class UserError(Exception):
 
 
 def validate(args: Args) -> Args:
-    """Everything that can be checked without reading files or building an env."""
+    """Everything that can be checked without reading files or building an env; all but the
+    terrain's name before the heavy imports."""
     if not args.policy:
         raise UserError("--policy: give at least one policy file")
     if args.protocol not in PROTOCOLS:
@@ -112,15 +113,72 @@ def validate(args: Args) -> Args:
         raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
     if args.seeds < 1:
         raise UserError(f"--seeds: must be >= 1, got {args.seeds}")
-    if not args.episode_s >= 0.02:
-        raise UserError(f"--episode-s: must be at least one control step (0.02 s), "
+    if not 0.02 <= args.episode_s < math.inf:
+        raise UserError(f"--episode-s: must be finite and at least one control step (0.02 s), "
                         f"got {args.episode_s}")
     if args.axis not in AXES:
         raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
+    if args.command_vx is not None and not math.isfinite(args.command_vx):
+        raise UserError(f"--command-vx: must be a finite velocity (m/s), got {args.command_vx}")
+    if not 0 <= args.seed < 2**32:
+        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    if any(not label.strip() for label in args.labels):
+        raise UserError("--labels: a label is empty")
     if args.out_dir is None:
         args.out_dir = os.path.join("runs", f"eval__{args.protocol}__{args.terrain}")
+    problem = output_problem(args.out_dir, folder=True)
+    if problem:
+        raise UserError(f"--out-dir: {problem}")
+    from envs.terrain import TILE_TYPES  # last: the heavy imports
+
+    if args.terrain not in ("flat",) + TILE_TYPES:
+        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; choose flat or one of "
+                        f"{', '.join(TILE_TYPES)}")
     return args
 
+
+def output_problem(path: str, folder: bool) -> Optional[str]:
+    """Why path cannot be written as a folder (or a file), or None. Missing parent folders are
+    created when the output is written, so the nearest existing one must be a writable folder;
+    checked before any work, so that a mistake costs no simulation."""
+    if not path:
+        return "the path is empty"
+    if os.path.exists(path):
+        if folder != os.path.isdir(path):
+            return (f"{path} is a folder, not a file" if os.path.isdir(path)
+                    else f"{path} is a file, not a folder")
+        if not os.access(path, os.W_OK | (os.X_OK if folder else 0)):
+            return f"{path} is not writable"
+        return None
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    return None
+
+
+def parse(argv: Optional[list[str]] = None) -> Args:
+    """The flags in argv (default sys.argv[1:]); tyro exits with code 2 on one it cannot parse."""
+    import tyro
+
+    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+
+
+def refused(error: UserError) -> int:
+    """A mistake as the command line reports it: one stderr line, exit code 2."""
+    print(f"error: {error}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":  # a mistaken flag is refused before the heavy imports below (seconds)
+    ARGS = parse()
+    try:
+        validate(ARGS)
+    except UserError as error:
+        sys.exit(refused(error))
 
 # Heavy imports after Args.
 import jax  # noqa: E402
@@ -826,17 +884,16 @@ def main(args: Args) -> dict:
     return result
 
 
-def cli() -> int:
-    import tyro
-
-    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+def cli(argv: Optional[list[str]] = None, args: Optional[Args] = None) -> int:
+    """The command line: evaluates the flags in argv (default sys.argv[1:]; or args, already
+    parsed) and returns the exit code, 0, or 2 after one stderr line `error: ...`."""
+    args = parse(argv) if args is None else args
     try:
         main(args)
     except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return refused(error)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(cli())
+    sys.exit(cli(args=ARGS))
