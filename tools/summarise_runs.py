@@ -72,7 +72,7 @@ def plot(args: Args) -> None:
     columns = min(3, len(args.keys))
     rows = -(-len(args.keys) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.0 * rows), squeeze=False)
-    for run in args.runs:
+    for index, run in enumerate(args.runs):  # one colour per run in every panel
         log = read_log(run)
         for ax, key in zip(axes.flat, args.keys):
             points = [(r["iteration"], r[key]) for r in log if r.get(key) is not None]
@@ -81,7 +81,7 @@ def plot(args: Args) -> None:
             x, y = map(np.asarray, zip(*points))
             k = max(1, min(args.smooth, len(y)))
             y = np.convolve(y, np.ones(k) / k, mode="valid")
-            ax.plot(x[k - 1:], y, label=os.path.basename(os.path.normpath(run)))
+            ax.plot(x[k - 1:], y, color=f"C{index % 10}", label=os.path.basename(os.path.normpath(run)))
             ax.set_title(key, fontsize=10)
             ax.set_xlabel("iteration", fontsize=8)
     for ax in axes.flat[len(args.keys):]:
