@@ -107,3 +107,19 @@ class DelayedPushEnv:
 
     def curriculum_move(self, state):
         return jnp.int32(0)
+
+
+def random_actor_arrays(obs_size: int, hidden: int, seed: int = 0) -> dict:
+    """A one-hidden-layer actor with its normaliser, in the training scripts' policy.npz key
+    format (float32, small random weights); callers add __meta__."""
+    rng = np.random.default_rng(seed)
+    actor = "actor['params']"
+    arrays = {
+        f"{actor}['MLP_0']['Dense_0']['kernel']": 0.05 * rng.standard_normal((obs_size, hidden)),
+        f"{actor}['MLP_0']['Dense_0']['bias']": np.zeros(hidden),
+        f"{actor}['MLP_0']['Dense_1']['kernel']": 0.05 * rng.standard_normal((hidden, 12)),
+        f"{actor}['MLP_0']['Dense_1']['bias']": np.zeros(12),
+        f"{actor}['log_std']": np.full(12, np.log(0.5)),
+        "obs_mean": np.zeros(obs_size), "obs_var": np.ones(obs_size),
+    }
+    return {k: v.astype(np.float32) for k, v in arrays.items()}

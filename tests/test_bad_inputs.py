@@ -29,6 +29,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
+from tests.helpers import random_actor_arrays
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OBS_SIZE, HIDDEN, PRIVILEGED_SIZE = 270, 8, 260
 ACTOR = "actor['params']"
@@ -43,16 +45,7 @@ DISTURBER = "disturber['params']"
 def policy_arrays() -> dict:
     """A small aliengo policy in the training scripts' policy.npz format (random weights), with
     the __meta__ entries export_policy.py needs."""
-    rng = np.random.default_rng(0)
-    arrays = {
-        f"{ACTOR}['MLP_0']['Dense_0']['kernel']": 0.05 * rng.standard_normal((OBS_SIZE, HIDDEN)),
-        f"{ACTOR}['MLP_0']['Dense_0']['bias']": np.zeros(HIDDEN),
-        f"{ACTOR}['MLP_0']['Dense_1']['kernel']": 0.05 * rng.standard_normal((HIDDEN, 12)),
-        f"{ACTOR}['MLP_0']['Dense_1']['bias']": np.zeros(12),
-        f"{ACTOR}['log_std']": np.full(12, np.log(0.5)),
-        "obs_mean": np.zeros(OBS_SIZE), "obs_var": np.ones(OBS_SIZE),
-    }
-    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
+    arrays = random_actor_arrays(OBS_SIZE, HIDDEN)
     arrays["__meta__"] = np.array(json.dumps(policy_meta()))
     return arrays
 

@@ -18,6 +18,7 @@ import hinf_ppo_aliengo as hp
 import sim2sim
 from envs import A1BipedConfig, A1BipedEnv, a1_biped, aliengo
 from tests.conftest import JittedEnv
+from tests.helpers import random_actor_arrays
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -133,18 +134,8 @@ def exported_biped(tmp_path_factory):
     """An A1 biped policy without training: a policy.npz in hinf_ppo_a1_biped.py's save_policy
     format (flax names, normaliser, __meta__) with small random weights, exported."""
     folder = tmp_path_factory.mktemp("sim2sim_biped")
-    rng = np.random.default_rng(0)
     obs_size, hidden = 6 * 45, 16
-    actor = "actor['params']"
-    arrays = {
-        f"{actor}['MLP_0']['Dense_0']['kernel']": 0.05 * rng.standard_normal((obs_size, hidden)),
-        f"{actor}['MLP_0']['Dense_0']['bias']": np.zeros(hidden),
-        f"{actor}['MLP_0']['Dense_1']['kernel']": 0.05 * rng.standard_normal((hidden, 12)),
-        f"{actor}['MLP_0']['Dense_1']['bias']": np.zeros(12),
-        f"{actor}['log_std']": np.full(12, np.log(0.5)),
-        "obs_mean": np.zeros(obs_size), "obs_var": np.ones(obs_size),
-    }
-    arrays = {k: v.astype(np.float32) for k, v in arrays.items()}
+    arrays = random_actor_arrays(obs_size, hidden)
     meta = {"script": "hinf_ppo_a1_biped.py", "robot": "a1_biped", "iteration": 0,
             "actor_hidden": [hidden], "activation": "elu", "obs_size": obs_size,
             "action_size": 12, "history_length": 6, "action_scale": 0.5, "control_dt": 0.02,
