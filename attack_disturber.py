@@ -17,7 +17,9 @@ disturbance (`envs/policy.py`: `load_attacker`, `attacker_force`).
 
 The whole iteration (rollout of the frozen policy against the disturber, epochs x minibatches of
 the disturber's PPO, eta average) is one jitted function; the Python loop only logs and saves.
-README.md ("Attacking a policy") describes the outputs and the choices made here.
+Checkpoint files, signals and the CLI's error convention are plumbing, in run_utils.py.
+README.md ("Attacking a policy") describes the outputs, the metric names and the choices made
+here.
 """
 
 from __future__ import annotations
@@ -26,10 +28,20 @@ import dataclasses
 import json
 import math
 import os
-import signal
 import sys
 import time
 from typing import NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import linen as nn
+from flax import struct
+
+import run_utils
+from envs import A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv, disturbance, legged, terrain
+from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker
+from run_utils import UserError, check_bounds
 
 # ---------------------------------------------------------------------------------------------
 # Args
@@ -134,62 +146,36 @@ class Args:
     learning rate)"""
 
 
-class UserError(Exception):
-    """A bad flag or file: reported as one line, exit code 2, no traceback."""
-
-
 def validate(args: Args) -> Args:
     """Turn every bad flag into one readable error before anything is loaded or compiled. The
     defaults that depend on the robot are filled in by resolve_for_robot."""
     if args.policy is None and args.resume is None:
         raise UserError("--policy: required, the policy.npz of the policy to attack")
-    for field in dataclasses.fields(args):  # nan and inf pass every comparison below
-        value = getattr(args, field.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise UserError(f"--{field.name.replace('_', '-')}: must be a finite number, got {value}")
+    run_utils.check_finite(args)
     if args.command is not None and not all(math.isfinite(x) for x in args.command):
         raise UserError(f"--command: must be finite numbers, got {args.command}")
-    if args.disturber not in DISTURBERS:
-        raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
-                        f"choose one of {', '.join(DISTURBERS)}")
-    if args.critic_target not in CRITIC_TARGETS:
-        raise UserError(f"--critic-target: unknown target {args.critic_target!r}; "
-                        f"choose one of {', '.join(CRITIC_TARGETS)}")
+    run_utils.check_choice(args.disturber, DISTURBERS, "disturber", "disturber")
+    run_utils.check_choice(args.critic_target, CRITIC_TARGETS, "critic_target", "target")
+    run_utils.check_choice(args.terrain, terrain.TERRAIN_NAMES, "terrain", "terrain")
     if args.disturber == "uniform-direction" and args.force_magnitude is None:
         raise UserError("--force-magnitude: required with --disturber uniform-direction (N)")
     if args.force_magnitude is not None and args.disturber != "uniform-direction":
         raise UserError("--force-magnitude: only with --disturber uniform-direction")
-    if args.force_magnitude is not None and not args.force_magnitude > 0:
-        raise UserError(f"--force-magnitude: must be > 0 N, got {args.force_magnitude}")
-    if not 0.0 <= args.cost_gamma < 1.0:  # the absorbing fall's value is C_max / (1 - gamma_2)
-        raise UserError(f"--cost-gamma: must be in [0, 1), got {args.cost_gamma}")
-    if not 0.0 <= args.gae_lambda <= 1.0:
-        raise UserError(f"--gae-lambda: must be in [0, 1], got {args.gae_lambda}")
-    for name in ("disturber_ent_coef", "eta_min_force_norm"):
-        if getattr(args, name) < 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {getattr(args, name)}")
-    if not args.eta > 0:
-        raise UserError(f"--eta: must be > 0, got {args.eta}")
-    if args.max_force is not None and not args.max_force > 0:
-        raise UserError(f"--max-force: must be > 0 N, got {args.max_force}")
-    for name in ("num_envs", "rollout_length", "iterations", "update_epochs", "num_minibatches",
-                 "log_every", "save_every"):
-        if getattr(args, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    # the absorbing fall's value is C_max / (1 - gamma_2)
+    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
+    check_bounds(args, ("gae_lambda", "terrain_difficulty"), 0.0, 1.0)
+    check_bounds(args, ("disturber_ent_coef", "eta_min_force_norm"), 0.0)
+    check_bounds(args, ("eta", "force_magnitude", "max_force", "disturber_learning_rate",
+                        "critic_learning_rate", "clip_coef", "disturber_init_std",
+                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
+    check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
+                        "num_minibatches", "log_every", "save_every"), 1)
     if (args.num_envs * args.rollout_length) % args.num_minibatches:
         raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide the batch of "
                         f"num_envs x rollout_length = {args.num_envs * args.rollout_length}")
-    for name in ("disturber_learning_rate", "critic_learning_rate", "clip_coef",
-                 "disturber_init_std", "episode_length_s", "max_grad_norm"):
-        if not getattr(args, name) > 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
-    if not args.hidden or min(args.hidden) < 1:
-        raise UserError(f"--hidden: needs one or more positive layer widths, got {args.hidden}")
-    if args.terrain not in terrain.TERRAIN_NAMES:  # (the module is imported below Args)
-        raise UserError(f"--terrain: unknown terrain {args.terrain!r}; "
-                        f"choose one of {', '.join(terrain.TERRAIN_NAMES)}")
-    if not 0.0 <= args.terrain_difficulty <= 1.0:
-        raise UserError(f"--terrain-difficulty: must be in [0, 1], got {args.terrain_difficulty}")
+    run_utils.check_layers(args, ("hidden",))
+    if args.run_name is not None:
+        run_utils.check_run_name(args.run_name)
     return args
 
 
@@ -207,20 +193,9 @@ def resolve_for_robot(args: Args, robot: str) -> Args:
     if args.run_name is None:
         policy_run = os.path.basename(os.path.dirname(os.path.abspath(args.policy)))
         args.run_name = f"{args.exp_name}__{policy_run}__{args.seed}__{int(time.time())}"
+    run_utils.check_run_name(args.run_name)
     return args
 
-
-# Heavy imports after Args, so that `--help` and bad flags answer at once.
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-from flax import linen as nn  # noqa: E402
-from flax import struct  # noqa: E402
-
-from envs import (A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv,  # noqa: E402
-                  disturbance, legged, terrain)
-from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # The frozen policy and the environment
@@ -238,13 +213,16 @@ def make_env(args: Args, robot: str):
     """The task's env at the attack's command, floor and force bound (observation noise and
     Table 3 randomisation as in training)."""
     command = None if args.command is None else tuple(args.command)
-    if robot == "aliengo":
-        return AliengoEnv(AliengoConfig(terrain=args.terrain,
-                                        terrain_difficulty=args.terrain_difficulty,
-                                        fixed_command=command, max_force=args.max_force,
+    try:
+        if robot == "aliengo":
+            return AliengoEnv(AliengoConfig(terrain=args.terrain,
+                                            terrain_difficulty=args.terrain_difficulty,
+                                            fixed_command=command, max_force=args.max_force,
+                                            episode_length_s=args.episode_length_s))
+        return A1BipedEnv(A1BipedConfig(fixed_command=command, max_force=args.max_force,
                                         episode_length_s=args.episode_length_s))
-    return A1BipedEnv(A1BipedConfig(fixed_command=command, max_force=args.max_force,
-                                    episode_length_s=args.episode_length_s))
+    except ValueError as error:  # a setting the env's config refuses
+        raise UserError(str(error)) from None
 
 
 def check_policy_fits(policy: MLPFile, env, path: str):
@@ -284,13 +262,11 @@ def tree_where(mask, on_true, on_false):
 class BatchedEnv:
     """num_envs copies of the env stepped together, each reset when its episode ends.
 
-    As in the training scripts: fresh reset states are drawn once per rollout and swapped in
-    where an episode ends. With the Aliengo's terrain curriculum, each environment gets three,
-    on its terrain column one level down, on the same level and one level up, and the
-    curriculum's verdict on the finished episode picks one. The biped has flat ground only.
+    As in the training scripts: a pool of fresh reset states is drawn once per rollout and
+    swapped in where an episode ends; on the Aliengo's terrain curriculum the pool has one draw
+    per level the episode can earn (AliengoEnv.reset_pool and restart_states). The biped has
+    flat ground only.
     """
-
-    CURRICULUM_MOVES = (-1, 0, 1)  # the fresh states' levels relative to the current one
 
     def __init__(self, env, num_envs: int):
         self.env = env
@@ -300,32 +276,15 @@ class BatchedEnv:
     def reset(self, rng):
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
-    def fresh_states(self, state, rng):
-        """Reset states to swap in during the coming rollout: (num_envs, ...) without the
-        curriculum, (3, num_envs, ...) with it (CURRICULUM_MOVES)."""
-        if not self.curriculum:
-            return self.reset(rng)
-        level, column = state.info["terrain_level"], state.info["terrain_column"]  # (N,)
-        k_level, k_reset = jax.random.split(rng)
-        moves = jnp.array(self.CURRICULUM_MOVES)[:, None]  # (3, 1)
-        levels = terrain.next_level(level[None], moves, self.env.terrain_map.num_levels,
-                                    k_level)  # (3, N)
-        columns = jnp.broadcast_to(column, levels.shape)
-        keys = jax.random.split(k_reset, levels.shape)  # (3, N) keys
-        return jax.vmap(jax.vmap(self.env.reset_on_tile))(keys, levels, columns)
-
-    def step(self, state, action, force, fresh):
-        """Returns (state to continue from, the finished step's state before any reset).
+    def step(self, state, action, force, pool):
+        """Returns (state to continue from, the stepped state before any reset).
 
         force: (num_envs, 3) N, world frame; the env clips its norm to its max_force.
         """
         state = state.replace(info={**state.info, "disturbance": force})
-        finished = jax.vmap(self.env.step)(state, action)
-        if self.curriculum:  # where each finished episode sends its robot
-            pick = jax.vmap(self.env.curriculum_move)(finished) + 1  # (num_envs,) into fresh
-            fresh = jax.tree.map(lambda x: x[pick, jnp.arange(self.num_envs)], fresh)
-        continuing = tree_where(finished.done > 0, fresh, finished)
-        return continuing, finished
+        stepped = jax.vmap(self.env.step)(state, action)
+        restart = self.env.restart_states(stepped, pool)
+        return tree_where(stepped.done > 0, restart, stepped), stepped
 
 
 # ---------------------------------------------------------------------------------------------
@@ -456,16 +415,16 @@ def worst_cost_to_go(args: Args, env) -> float:
     return env.R_task_max / (1.0 - args.cost_gamma)
 
 
-def disturbance_force(args, disturber_net, disturber_params, privileged_n, rng):
+def disturbance_force(args, disturber_net, disturber_params, privileged_obs_norm, rng):
     """The force for the coming step. Returns (force (N, 3) N, the disturber's sample, its log
     prob); the last two are zeros for the random references."""
     if args.disturber == "learned":
-        mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+        mean, log_std = disturber_net.apply(disturber_params, privileged_obs_norm)
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         log_prob = gaussian_log_prob(sample, mean, log_std)
         force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
         return force, sample, log_prob
-    num_envs = privileged_n.shape[0]
+    num_envs = privileged_obs_norm.shape[0]
     if args.disturber == "uniform":
         force = disturbance.uniform_force(rng, args.max_force, (num_envs,))
     else:  # uniform-direction: the magnitude held at --force-magnitude
@@ -478,47 +437,47 @@ def rollout(args, batched_env, policy, policy_params, networks, ts: AttackState)
     transitions (T, N), per-step statistics for logging)."""
     disturber_net, critic = networks
     rng, reset_rng = jax.random.split(ts.rng)
-    fresh = batched_env.fresh_states(ts.env_state, reset_rng)  # swapped in at episode ends
+    pool = batched_env.env.reset_pool(ts.env_state, reset_rng)  # swapped in at episode ends
     value_after_fall = worst_cost_to_go(args, batched_env.env)
 
     def value_of(privileged_obs):
         if args.disturber != "learned":  # the random references learn nothing
             return jnp.zeros(privileged_obs.shape[0])
-        privileged_n = ts.privileged_stats.normalise(privileged_obs)
-        return value_after_fall * critic.apply(ts.critic_params, privileged_n)
+        privileged_obs_norm = ts.privileged_stats.normalise(privileged_obs)
+        return value_after_fall * critic.apply(ts.critic_params, privileged_obs_norm)
 
     def step(carry, _):
         env_state, episode_return, episode_length, rng = carry
         rng, k_force = jax.random.split(rng)
         action = policy_action(policy, policy_params, env_state.obs["state"])
-        privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
+        privileged_obs_norm = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
         force, d_sample, d_log_prob = disturbance_force(
-            args, disturber_net, ts.disturber_params, privileged_n, k_force)
+            args, disturber_net, ts.disturber_params, privileged_obs_norm, k_force)
 
-        next_state, finished = batched_env.step(env_state, action, force, fresh)
+        next_state, stepped = batched_env.step(env_state, action, force, pool)
         # a fall is an absorbing state of maximum cost; a time-out bootstraps the final state
-        next_value = jnp.where(finished.info["fell"] > 0, value_after_fall,
-                               value_of(finished.obs["privileged_state"]))
+        next_value = jnp.where(stepped.info["fell"] > 0, value_after_fall,
+                               value_of(stepped.obs["privileged_state"]))
 
         transition = Transition(
             privileged_obs=env_state.obs["privileged_state"],
-            cost=finished.info["cost"],
-            force_norm=jnp.linalg.norm(finished.info["disturbance"], axis=-1) / args.max_force,
-            done=finished.done,
+            cost=stepped.info["cost"],
+            force_norm=jnp.linalg.norm(stepped.info["disturbance"], axis=-1) / args.max_force,
+            done=stepped.done,
             value=value_of(env_state.obs["privileged_state"]),
             next_value=next_value,
             disturber_sample=d_sample,
             disturber_log_prob=d_log_prob,
         )
-        episode_return = episode_return + finished.reward
+        episode_return = episode_return + stepped.reward
         episode_length = episode_length + 1
-        stats = {"done": finished.done, "episode_return": episode_return,
-                 "episode_length": episode_length, "fell": finished.info["fell"],
-                 "task_reward": finished.info["task_reward"], "reward": finished.reward}
-        if "stood_up" in finished.info:  # the biped: up on its hind legs
-            stats["stood_up"] = finished.info["stood_up"]
-        episode_return = episode_return * (1.0 - finished.done)
-        episode_length = episode_length * (1.0 - finished.done)
+        stats = {"done": stepped.done, "episode_return": episode_return,
+                 "episode_length": episode_length, "fell": stepped.info["fell"],
+                 "task_reward": stepped.info["task_reward"], "reward": stepped.reward}
+        if "stood_up" in stepped.info:  # the biped: up on its hind legs
+            stats["stood_up"] = stepped.info["stood_up"]
+        episode_return = episode_return * (1.0 - stepped.done)
+        episode_length = episode_length * (1.0 - stepped.done)
         return (next_state, episode_return, episode_length, rng), (transition, stats)
 
     carry = (ts.env_state, ts.episode_return, ts.episode_length, rng)
@@ -574,9 +533,9 @@ def clipped_surrogate(ratio, advantage, clip_coef):
                                 jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
 
 
-def disturber_loss(disturber_params, batch, disturber_net, privileged_n, args):
+def disturber_loss(disturber_params, batch, disturber_net, privileged_obs_norm, args):
     """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form)."""
-    mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+    mean, log_std = disturber_net.apply(disturber_params, privileged_obs_norm)
     log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
     objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
@@ -586,9 +545,9 @@ def disturber_loss(disturber_params, batch, disturber_net, privileged_n, args):
                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef)}
 
 
-def critic_loss(critic_params, batch, critic, privileged_n, args, scale):
+def critic_loss(critic_params, batch, critic, privileged_obs_norm, args, scale):
     """The value function's PPO-clipped squared error, in units of worst_cost_to_go."""
-    value = critic.apply(critic_params, privileged_n)
+    value = critic.apply(critic_params, privileged_obs_norm)
     old, target = batch["value"] / scale, batch["return"] / scale
     clipped = old + jnp.clip(value - old, -args.clip_coef, args.clip_coef)
     return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
@@ -609,7 +568,8 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
 
 def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
     """PPO on the disturber and its value function, then eta; the random references learn
-    nothing. scale: worst_cost_to_go, the value function's unit."""
+    nothing. scale: worst_cost_to_go, the value function's unit. Returns (state, the losses'
+    means, whether the eta update was skipped)."""
     disturber_net, critic = networks
     disturber_optimiser, critic_optimiser = optimisers
     metrics = {}
@@ -628,15 +588,15 @@ def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
 
         def minibatch_step(carry, minibatch):
             d_params, d_opt_state, v_params, v_opt_state = carry
-            privileged_n = ts.privileged_stats.normalise(minibatch["privileged_obs"])
+            privileged_obs_norm = ts.privileged_stats.normalise(minibatch["privileged_obs"])
             d_grads, metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, disturber_net, privileged_n, args)
-            d_grads, metrics["grad_norm/disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
+                d_params, minibatch, disturber_net, privileged_obs_norm, args)
+            d_grads, metrics["grad_norm_disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
             updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
             d_params = optax.apply_updates(d_params, updates)
             metrics["value_loss"], v_grads = jax.value_and_grad(critic_loss)(
-                v_params, minibatch, critic, privileged_n, args, scale)
-            v_grads, metrics["grad_norm/critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
+                v_params, minibatch, critic, privileged_obs_norm, args, scale)
+            v_grads, metrics["grad_norm_critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
             updates, v_opt_state = critic_optimiser.update(v_grads, v_opt_state, v_params)
             v_params = optax.apply_updates(v_params, updates)
             return (d_params, d_opt_state, v_params, v_opt_state), metrics
@@ -659,12 +619,10 @@ def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
                                   tr.cost.size, args.eta_min_force_norm)
     else:
         eta, skipped = ts.eta, jnp.array(True)
-    metrics.update(eta_update_skipped=skipped.astype(jnp.float32))
-
     ts = ts.replace(disturber_params=d_params, disturber_opt_state=d_opt_state,
                     critic_params=v_params, critic_opt_state=v_opt_state, eta=eta, rng=rng,
                     privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
-    return ts, metrics
+    return ts, metrics, skipped
 
 
 # ---------------------------------------------------------------------------------------------
@@ -701,42 +659,46 @@ def make_attack_step(args, batched_env, policy, networks, optimisers):
         ts, transitions, stats = rollout(args, batched_env, policy, policy_params, networks, ts)
         eta_used = ts.eta  # the eta of this iteration's advantage
         rollout_log_std = ts.disturber_params["params"]["log_std"]  # d_old's
-        ts, metrics = update(args, networks, optimisers, scale, ts, transitions)
+        ts, losses, eta_skipped = update(args, networks, optimisers, scale, ts, transitions)
         done = stats["done"]
         episodes = jnp.sum(done)
 
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
+        log_std = ts.disturber_params["params"]["log_std"]
+        charts = {
+            "cost": jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
+            "episodes": episodes,
+            "episode_return": per_episode(stats["episode_return"]),
+            "episode_length_s": per_episode(stats["episode_length"]) * batched_env.env.dt,
+            "fall_fraction": per_episode(stats["fell"]),
+            "falls_per_s": jnp.sum(stats["fell"]) / (done.size * batched_env.env.dt),
+            "reward": jnp.mean(stats["reward"]),
+            "task_reward": jnp.mean(stats["task_reward"]),
+        }
+        if "stood_up" in stats:
+            charts["stood_up"] = jnp.mean(stats["stood_up"])
+        if batched_env.curriculum:
+            charts["terrain_level"] = jnp.mean(
+                ts.env_state.info["terrain_level"].astype(jnp.float32))
+        hinf = {
+            "eta": ts.eta,
+            "force_N": jnp.mean(transitions.force_norm) * args.max_force,
+            "cost_per_force": jnp.sum(transitions.cost) / jnp.maximum(
+                jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
+            "attack_reward": jnp.mean(transitions.cost - eta_used * transitions.force_norm),
+            "disturber_std": jnp.mean(jnp.exp(log_std)),
+            "eta_update_skipped": eta_skipped.astype(jnp.float32),
+        }
+        if args.disturber == "learned":
+            hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+                transitions.disturber_sample, rollout_log_std, args.max_force)
+        metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf})
         finite = jnp.isfinite(ts.eta)
         for leaf in jax.tree.leaves((ts.disturber_params, ts.critic_params)):
             finite &= jnp.all(jnp.isfinite(leaf))
-        log_std = ts.disturber_params["params"]["log_std"]
-        metrics.update(
-            cost=jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
-            force_N=jnp.mean(transitions.force_norm) * args.max_force,
-            cost_per_force=jnp.sum(transitions.cost) / jnp.maximum(
-                jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
-            attack_reward=jnp.mean(transitions.cost - eta_used * transitions.force_norm),
-            eta=ts.eta,
-            disturber_std=jnp.mean(jnp.exp(log_std)),
-            episodes=episodes,
-            episode_return=per_episode(stats["episode_return"]),
-            episode_length_s=per_episode(stats["episode_length"]) * batched_env.env.dt,
-            fall_fraction=per_episode(stats["fell"]),
-            falls_per_s=jnp.sum(stats["fell"]) / (done.size * batched_env.env.dt),
-            reward=jnp.mean(stats["reward"]),
-            task_reward=jnp.mean(stats["task_reward"]),
-            finite=finite,
-        )
-        if args.disturber == "learned":
-            metrics["push_N"], metrics["push_noise_N"] = push_and_noise(
-                transitions.disturber_sample, rollout_log_std, args.max_force)
-        if "stood_up" in stats:
-            metrics["stood_up"] = jnp.mean(stats["stood_up"])
-        if batched_env.curriculum:
-            metrics["terrain_level"] = jnp.mean(
-                ts.env_state.info["terrain_level"].astype(jnp.float32))
+        metrics["finite"] = finite
         return ts.replace(iteration=ts.iteration + 1), metrics
 
     return jax.jit(attack_step, donate_argnums=0)
@@ -775,7 +737,7 @@ def init_attack_state(args, batched_env, networks, optimisers) -> AttackState:
 
 class Logger:
     """One line to stdout every log_every iterations, every iteration to
-    runs/{run_name}/metrics.jsonl, and to wandb with --track."""
+    runs/{run_name}/metrics.jsonl, and to wandb with --track, under the same keys."""
 
     def __init__(self, args: Args, run_dir: str):
         self.args = args
@@ -795,54 +757,28 @@ class Logger:
         if self.wandb is not None:
             self.wandb.log(metrics, step=iteration)
         if iteration % self.args.log_every == 0 or iteration == self.args.iterations:
-            ret, length = metrics["episode_return"], metrics["episode_length_s"]
+            def v(key, spec):  # "-" where nothing was measured
+                value = metrics.get(key)
+                return format(value, spec) if value is not None else "-".center(
+                    len(format(0.0, spec)))
+
             print(f"it {iteration:4d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{metrics['steps_per_s']:7,.0f} sps | cost {metrics['cost']:.3f} | |d| "
-                  f"{metrics['force_N']:5.1f} N"
-                  + (f" (push {metrics['push_N']:4.1f})" if "push_N" in metrics else "")
-                  + f" | eta {metrics['eta']:.3f} | policy return "
-                  f"{'   -  ' if ret is None else f'{ret:6.2f}'} | len "
-                  f"{'  -  ' if length is None else f'{length:5.1f}'} s | falls/s "
-                  f"{metrics['falls_per_s']:.3f} | task "
-                  f"{metrics['task_reward']:.3f}"
-                  + (f" | up {metrics['stood_up']:.2f}" if "stood_up" in metrics else "")
-                  + (f" | level {metrics['terrain_level']:.2f}" if "terrain_level" in metrics
-                     else ""), flush=True)
+                  f"{v('charts/steps_per_s', '7,.0f')} sps | cost {v('charts/cost', '.3f')} | |d| "
+                  f"{v('hinf/force_N', '5.1f')} N"
+                  + (f" (push {v('hinf/push_N', '4.1f')})" if "hinf/push_N" in metrics else "")
+                  + f" | eta {v('hinf/eta', '.3f')} | policy return "
+                  f"{v('charts/episode_return', '6.2f')} | len "
+                  f"{v('charts/episode_length_s', '5.1f')} s | falls/s "
+                  f"{v('charts/falls_per_s', '.3f')} | task {v('charts/task_reward', '.3f')}"
+                  + (f" | up {v('charts/stood_up', '.2f')}" if "charts/stood_up" in metrics
+                     else "")
+                  + (f" | level {v('charts/terrain_level', '.2f')}"
+                     if "charts/terrain_level" in metrics else ""), flush=True)
 
     def close(self):
         self.file.close()
         if self.wandb is not None:
             self.wandb.finish()
-
-
-def flatten_with_names(tree) -> dict:
-    return {jax.tree_util.keystr(path): np.asarray(leaf)
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
-
-
-def write_npz(path: str, arrays: dict):
-    """Plain arrays in one .npz (no pickle), written to a temporary file and then renamed, so
-    that a run killed while saving keeps its previous file."""
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def read_npz(path: str) -> dict:
-    if not os.path.isfile(path):
-        raise UserError(f"--resume: no checkpoint at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except Exception:  # a truncated or foreign file
-        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
-
-
-def save_checkpoint(path: str, ts: AttackState, args: Args):
-    """Everything needed to resume, with the run's arguments as a JSON string."""
-    arrays = flatten_with_names(jax.device_get(ts))
-    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
-    write_npz(path, arrays)
 
 
 def save_attacker_file(path: str, ts: AttackState, args: Args, robot: str):
@@ -857,146 +793,71 @@ def save_attacker_file(path: str, ts: AttackState, args: Args, robot: str):
                   meta)
 
 
-def load_checkpoint(path: str, template: AttackState) -> AttackState:
-    """Fill the template's leaves from a checkpoint, checking every name and shape."""
-    stored = read_npz(path)
-    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    leaves = []
-    for key_path, leaf in paths:
-        name = jax.tree_util.keystr(key_path)
-        if name not in stored or stored[name].shape != np.shape(leaf):
-            raise UserError(f"--resume: {path} does not match this run's configuration "
-                            f"(entry {name!r} missing or of another shape)")
-        leaves.append(jnp.asarray(stored[name], dtype=jnp.asarray(leaf).dtype))
-    return jax.tree_util.tree_unflatten(treedef, leaves)
-
-
-def read_checkpoint_args(path: str) -> Args:
-    stored = read_npz(path)
-    try:
-        args = json.loads(str(stored["__args__"]))
-        args["hidden"] = tuple(args["hidden"])
-        if args["command"] is not None:
-            args["command"] = tuple(args["command"])
-        return Args(**args)
-    except Exception:
-        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
-
-
 # ---------------------------------------------------------------------------------------------
 # main
 # ---------------------------------------------------------------------------------------------
 
-
-def to_python(metrics: dict) -> dict:
-    out = {}
-    for key, value in metrics.items():
-        value = float(value)
-        out[key] = value if math.isfinite(value) else None
-    return out
+# What --resume may change: how long the attack goes on and how it logs; the rest is the
+# checkpoint's (run_utils.resumed_args refuses a different value).
+RESUME_CHANGEABLE = ("iterations", "log_every", "save_every", "track")
 
 
 def main(args: Args) -> dict:
     """Trains the attacker; returns the last iteration's metrics. Raises UserError for bad
     input."""
-    if args.resume:
-        resume_path, iterations = args.resume, args.iterations
-        args = read_checkpoint_args(resume_path)
-        args.resume, args.iterations = resume_path, iterations  # a resumed run may run longer
+    if args.resume:  # a resumed run may run longer
+        args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
     args = validate(args)
     policy = read_policy(args.policy)
     robot = policy.meta["robot"]
     args = resolve_for_robot(args, robot)
     env = make_env(args, robot)
     check_policy_fits(policy, env, args.policy)
-
-    run_dir = os.path.join("runs", args.run_name)
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "args.json"), "w") as f:
-        json.dump(dataclasses.asdict(args), f, indent=2)
+    run_dir = run_utils.prepare_run_dir(args.run_name, args, resuming=bool(args.resume))
 
     batched_env = BatchedEnv(env, args.num_envs)
     networks, optimisers = make_networks(args), make_optimisers(args)
     ts = init_attack_state(args, batched_env, networks, optimisers)
     if args.resume:
-        ts = load_checkpoint(args.resume, ts)
+        ts = jax.tree.map(jnp.asarray, run_utils.load_checkpoint(args.resume, ts))
         print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
     attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
     frozen = policy_arrays(policy)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
     attacker_path = os.path.join(run_dir, "attacker.npz")
-    stop = {"signal": None}
 
     def save(ts):
-        save_checkpoint(checkpoint_path, ts, args)
+        run_utils.save_checkpoint(checkpoint_path, ts, args)
         save_attacker_file(attacker_path, ts, args, robot)
 
-    def request_stop(signum, _frame):
-        # finish the running iteration, then save; a second Ctrl-C aborts at once
-        stop["signal"] = signum
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        print(f"signal {signum}: saving after this iteration", flush=True)
-
-    previous_handlers = {sig: signal.signal(sig, request_stop)
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
-    logger = Logger(args, run_dir)
     print(f"run {args.run_name}: attacking {args.policy} ({robot}), disturber={args.disturber} "
           f"max_force={args.max_force:g} N eta={args.eta:g}{' (fixed)' if args.fixed_eta else ''} "
           f"command={args.command} terrain={args.terrain if robot == 'aliengo' else 'flat'} "
           f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
-    steps_per_iteration = args.num_envs * args.rollout_length
-    metrics = {}
-    start_iteration = int(ts.iteration)
+    print(f"compiling the attack step and running iteration {int(ts.iteration) + 1} (about a "
+          "minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is done",
+          flush=True)
+    logger = Logger(args, run_dir)
     try:
-        while int(ts.iteration) < args.iterations and stop["signal"] is None:
-            started = time.time()
-            ts, device_metrics = attack_step(ts, frozen)
-            metrics = to_python(jax.device_get(device_metrics))
-            iteration = int(ts.iteration)
-            if not metrics.pop("finite"):
-                raise FloatingPointError(
-                    f"NaN or inf in the disturber's parameters at iteration {iteration}; "
-                    f"stopping. The last good checkpoint is {checkpoint_path} (if one was "
-                    f"written).")
-            elapsed = time.time() - started
-            metrics.update(env_steps=iteration * steps_per_iteration,
-                           steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
-            if iteration == start_iteration + 1:
-                print(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
-            logger.log(iteration, metrics)
-            if iteration % args.save_every == 0 or iteration == args.iterations:
-                save(ts)
+        ts, metrics, stopped = run_utils.train_loop(
+            lambda ts: attack_step(ts, frozen), ts, iterations=args.iterations,
+            steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
+            save_every=args.save_every, checkpoint_path=checkpoint_path)
     finally:
-        for sig, handler in previous_handlers.items():
-            signal.signal(sig, handler)
         logger.close()
-    if stop["signal"] is not None:
-        save(ts)
-        print(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
-              f"checkpoint saved to {checkpoint_path}, attacker {attacker_path}", flush=True)
-    else:
+    if not stopped:
         print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
               f"attacker {attacker_path}", flush=True)
     if metrics:
-        print(f"last iteration: cost {metrics['cost']:.3f}, mean force {metrics['force_N']:.1f} N, "
-              f"eta {metrics['eta']:.3f}, task reward {metrics['task_reward']:.3f}", flush=True)
+        print(f"last iteration: cost {metrics['charts/cost']:.3f}, mean force "
+              f"{metrics['hinf/force_N']:.1f} N, eta {metrics['hinf/eta']:.3f}, task reward "
+              f"{metrics['charts/task_reward']:.3f}", flush=True)
     return metrics
 
 
-def cli() -> int:
-    import tyro
-
-    args = tyro.cli(Args)
-    try:
-        main(args)
-    except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except FloatingPointError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    return 0
+def cli(argv: Optional[list[str]] = None) -> int:
+    return run_utils.run_cli(main, Args, argv)
 
 
 if __name__ == "__main__":

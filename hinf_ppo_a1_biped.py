@@ -13,10 +13,12 @@ L_Hinf = E[eta ||d|| - C + V_cost(s) - V_cost(s')], and lambda follows dual grad
     python hinf_ppo_a1_biped.py --variant baseline              # uniform 0-50 N forces, no H-inf
     python hinf_ppo_a1_biped.py --num-envs 64 --iterations 50   # a CPU-sized run
 
-The whole iteration (rollout, advantages, epochs x minibatches, dual and eta updates) is one
-jitted function; the Python loop only logs and checkpoints. README.md ("Training the A1 biped",
-and "Training" for the Aliengo) describes the outputs, the units of C and ||d||, and how the
-code maps to the paper's equations.
+Reading order: Args; the env wrapper; the networks; the rollout; advantages; losses; the PPO
+update; `train_step`, which is Algorithm 1 line by line; then setup, logging and `main`. The
+whole iteration is one jitted function; the Python loop only logs and checkpoints. Devices,
+checkpoint files, signals and the CLI's error convention are plumbing, in run_utils.py.
+README.md ("Training the A1 biped", and "Training" for the Aliengo) describes the outputs, the
+metric names, the units of C and ||d||, and how the code maps to the paper's equations.
 """
 
 from __future__ import annotations
@@ -25,10 +27,21 @@ import dataclasses
 import json
 import math
 import os
-import signal
 import sys
 import time
 from typing import NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import linen as nn
+from flax import struct
+
+import run_utils
+from envs import A1BipedConfig, A1BipedEnv, disturbance, legged
+from envs.a1_biped import R_TASK_MAX, REWARD_SCALES
+from run_utils import UserError, check_bounds, flag
 
 # ---------------------------------------------------------------------------------------------
 # Args
@@ -168,90 +181,6 @@ class Args:
     script the curriculum's first non-skipped update at ||d|| ~ 1e-3 sent eta to ~110)"""
 
 
-class UserError(Exception):
-    """A bad flag or file: reported as one line, exit code 2, no traceback."""
-
-
-def validate(args: Args) -> Args:
-    """Resolve --variant and turn every bad combination into one readable error."""
-    if args.variant is not None:
-        if args.variant not in VARIANTS:
-            raise UserError(f"--variant: unknown variant {args.variant!r}; "
-                            f"choose one of {', '.join(VARIANTS)}")
-        args.disturber, args.hinf_loss = VARIANTS[args.variant]
-    for field in dataclasses.fields(args):  # nan and inf pass every comparison below
-        value = getattr(args, field.name)
-        if isinstance(value, float) and not math.isfinite(value):
-            raise UserError(f"--{field.name.replace('_', '-')}: must be a finite number, got {value}")
-    if args.disturber not in DISTURBERS:
-        raise UserError(f"--disturber: unknown disturber {args.disturber!r}; "
-                        f"choose one of {', '.join(DISTURBERS)}")
-    if not args.eta > 0:
-        raise UserError(f"--eta: must be > 0, got {args.eta}")
-    if args.max_force < 0:
-        raise UserError(f"--max-force: must be >= 0 N, got {args.max_force}")
-    if args.disturber != "none" and args.max_force == 0:
-        raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; use --disturber none")
-    if args.lambda_init < 0 or args.alpha < 0:
-        raise UserError("--lambda-init and --alpha: must be >= 0")
-    if not args.lambda_max >= args.lambda_init:
-        raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
-                        f"got {args.lambda_max}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0.0 <= getattr(args, name) <= 1.0:
-            raise UserError(f"--{name.replace('_', '-')}: must be in [0, 1], got {getattr(args, name)}")
-    if not 0.0 <= args.cost_gamma < 1.0:  # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
-        raise UserError(f"--cost-gamma: must be in [0, 1), got {args.cost_gamma}")
-    for name in ("ent_coef", "vf_coef", "disturber_ent_coef", "desired_kl", "eta_min_force_norm"):
-        if getattr(args, name) < 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {getattr(args, name)}")
-    for name in ("actor_hidden", "critic_hidden"):
-        if not getattr(args, name) or min(getattr(args, name)) < 1:
-            raise UserError(f"--{name.replace('_', '-')}: needs one or more layer widths >= 1, "
-                            f"got {getattr(args, name)}")
-    if args.force_curriculum_iterations is None:
-        args.force_curriculum_iterations = args.iterations
-    for name in ("num_envs", "rollout_length", "iterations", "update_epochs", "num_minibatches",
-                 "log_every", "save_every", "force_curriculum_iterations"):
-        if getattr(args, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
-    if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
-        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
-                        f"--rollout-length {args.rollout_length}")
-    if args.num_devices < 0:
-        raise UserError(f"--num-devices: must be >= 0 (0 = all), got {args.num_devices}")
-    for name in ("learning_rate", "disturber_learning_rate", "clip_coef", "init_action_std",
-                 "disturber_init_std", "episode_length_s", "max_grad_norm"):
-        if not getattr(args, name) > 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be > 0, got {getattr(args, name)}")
-    if args.impl not in legged.IMPLS:  # (the module is imported below Args)
-        raise UserError(f"--impl: unknown MJX implementation {args.impl!r}; "
-                        f"choose {' or '.join(legged.IMPLS)}")
-    if args.impl == "warp":
-        try:
-            import warp  # noqa: F401
-        except ImportError:
-            raise UserError("--impl warp: needs warp-lang "
-                            "(pip install -r requirements-warp.txt)") from None
-    if args.run_name is None:
-        variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
-        args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
-    return args
-
-
-# Heavy imports after Args, so that `--help` and bad flags answer at once.
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
-from flax import linen as nn  # noqa: E402
-from flax import struct  # noqa: E402
-from jax.experimental import multihost_utils  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
-
-from envs import A1BipedConfig, A1BipedEnv, disturbance, legged  # noqa: E402
-from envs.a1_biped import R_TASK_MAX, REWARD_SCALES  # noqa: E402
-
 # ---------------------------------------------------------------------------------------------
 # Environment wrapper: batching, auto-reset, the disturbance field
 # ---------------------------------------------------------------------------------------------
@@ -287,8 +216,8 @@ class BatchedEnv:
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
     def step(self, state, action, force):
-        """The finished step's state, before any reset. force: (num_envs, 3) N, world frame;
-        the env clips its norm to its max_force."""
+        """The stepped state, before any reset. force: (num_envs, 3) N, world frame; the env
+        clips its norm to its max_force."""
         state = state.replace(info={**state.info, "disturbance": force})
         return jax.vmap(self.env.step)(state, action)
 
@@ -334,6 +263,20 @@ class ValueFunction(nn.Module):
     @nn.compact
     def __call__(self, obs):
         return MLP(self.hidden, 1)(obs)[..., 0]
+
+
+class Networks(NamedTuple):
+    actor: GaussianPolicy  # pi(a|s), on the actor observation
+    critic: ValueFunction  # V(s), on the privileged observation
+    cost_critic: ValueFunction  # V_cost(s), in units of worst_cost_to_go
+    disturber: GaussianPolicy  # d(s), a force in units of max force
+
+
+def make_networks(args: Args, env: A1BipedEnv) -> Networks:
+    return Networks(actor=GaussianPolicy(args.actor_hidden, env.action_size, args.init_action_std),
+                    critic=ValueFunction(args.critic_hidden),
+                    cost_critic=ValueFunction(args.critic_hidden),
+                    disturber=GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std))
 
 
 def gaussian_log_prob(x, mean, log_std):
@@ -403,6 +346,20 @@ class Transition(NamedTuple):
     disturber_log_prob: jnp.ndarray  # (N,) log d_old(sample|s)
 
 
+class EpisodeEnds(NamedTuple):
+    """What each step of the rollout reports for logging, (N,) each: whether an episode ended
+    there and, where it did, that episode's totals."""
+
+    done: jnp.ndarray  # 1.0 where an episode ended at this step
+    episode_return: jnp.ndarray  # its sum of R_t
+    episode_length: jnp.ndarray  # its control steps
+    fell: jnp.ndarray  # 1.0 where it ended by a fall
+    episode_stood_up: jnp.ndarray  # 1.0 where its robot stood up at some point
+    stood_up: jnp.ndarray  # info["stood_up"] of every step: up on the hind legs now
+    task_reward: jnp.ndarray  # R_task_t of every step (ended or not)
+    reward_terms: dict  # each Table 1 term's contribution at this step (scale x dt x term)
+
+
 @struct.dataclass
 class TrainState:
     params: dict  # {"actor", "critic", "cost_critic"}: one optimiser, adaptive learning rate
@@ -422,35 +379,8 @@ class TrainState:
     rng: jax.Array
 
 
-def make_networks(args: Args, env: A1BipedEnv):
-    actor = GaussianPolicy(args.actor_hidden, env.action_size, args.init_action_std)
-    critic = ValueFunction(args.critic_hidden)
-    cost_critic = ValueFunction(args.critic_hidden)
-    disturber_net = GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std)
-    return actor, critic, cost_critic, disturber_net
-
-
-def make_optimiser():
-    """Adam with the learning rate as state (for the KL schedule). Gradients reach it clipped
-    network by network (clip_each_network)."""
-    return optax.inject_hyperparams(optax.adam)
-
-
-def clip_grad_norm(grads, max_norm: float):
-    """(grads scaled down to a global norm of at most max_norm, their norm before)."""
-    norm = optax.global_norm(grads)
-    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
-
-
-def clip_each_network(grads: dict, max_norm: float):
-    """Each network's gradient (each top-level entry) clipped to max_norm on its own. Returns
-    (clipped gradients, {name: norm before clipping}). One global clip made the actor's gradient
-    depend on the critics' errors: at initialisation the norms were actor 1.6, V 0.09 and
-    V_cost 220 (C is not dt-scaled), so the actor's gradient was scaled by 1/220, by a factor
-    that then drifted as V_cost fitted (Adam's moment estimates lag such drifts)."""
-    clipped = {name: clip_grad_norm(g, max_norm) for name, g in grads.items()}
-    return ({name: g for name, (g, _) in clipped.items()},
-            {name: norm for name, (_, norm) in clipped.items()})
+# split over devices
+PER_ENV_FIELDS = ("env_state", "episode_return", "episode_length", "episode_stood_up")
 
 
 def uses_cost_critic(args: Args) -> bool:
@@ -466,13 +396,13 @@ def worst_cost_to_go(args: Args) -> float:
     return R_TASK_MAX / (1.0 - args.cost_gamma)
 
 
-def disturbance_force(args, disturber_net, disturber_params, privileged_n, iteration, rng):
+def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, iteration, rng):
     """The force for the coming step, by disturber mode. Returns (force (N, 3) N, the
     disturber's sample, its log prob); the last two are zeros unless the disturber is learned."""
-    num_envs = privileged_n.shape[0]
+    num_envs = privileged_obs_norm.shape[0]
     zeros3, zeros = jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
     if args.disturber == "learned":
-        mean, log_std = disturber_net.apply(disturber_params, privileged_n)
+        mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         log_prob = gaussian_log_prob(sample, mean, log_std)
         force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
@@ -497,44 +427,46 @@ def bootstrap_values(final_value, final_cost_value, fell, cost_value_after_fall)
             jnp.where(fell > 0, cost_value_after_fall, final_cost_value))
 
 
-def rollout(args, batched_env, networks, ts: TrainState):
-    """Runs pi_old (and d_old) for rollout_length steps. Returns (new ts, transitions (T, N),
-    finished-episode statistics)."""
-    actor, critic, cost_critic, disturber_net = networks
-    rng, reset_rng = jax.random.split(ts.rng)
-    fresh = batched_env.reset(reset_rng)  # swapped in where an episode ends (see BatchedEnv)
+def rollout(args, batched_env, networks: Networks, train_state: TrainState):
+    """Runs pi_old (and d_old) for rollout_length steps. Returns (new train state, transitions
+    (T, N), EpisodeEnds (T, N))."""
+    params = train_state.params
+    rng, reset_rng = jax.random.split(train_state.rng)
+    pool = batched_env.reset(reset_rng)  # swapped in where an episode ends (see BatchedEnv)
 
     def values_of(privileged_obs):
         """(V_old, V_cost_old) of raw privileged observations (V_cost 0 when it is not used)."""
-        privileged_n = ts.privileged_stats.normalise(privileged_obs)
-        value = critic.apply(ts.params["critic"], privileged_n)
+        privileged_obs_norm = train_state.privileged_stats.normalise(privileged_obs)
+        value = networks.critic.apply(params["critic"], privileged_obs_norm)
         if not uses_cost_critic(args):
             return value, jnp.zeros_like(value)
-        return value, worst_cost_to_go(args) * cost_critic.apply(ts.params["cost_critic"],
-                                                                 privileged_n)
+        return value, worst_cost_to_go(args) * networks.cost_critic.apply(
+            params["cost_critic"], privileged_obs_norm)
 
     # Each state's values are computed once: V(s_t+1) of a step is V(s_t) of the next one, or,
-    # where the episode ended, the fresh draw's, computed here for all draws.
-    fresh_values = values_of(fresh.obs["privileged_state"])
+    # where the episode ended, the pool's, computed here for all its draws.
+    pool_values = values_of(pool.obs["privileged_state"])
 
     def step(carry, _):
         env_state, (value, cost_value), episode_return, episode_length, episode_stood_up, rng = (
             carry)
         rng, k_action, k_force = jax.random.split(rng, 3)
-        obs_n = ts.obs_stats.normalise(env_state.obs["state"])
-        privileged_n = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
-        mean, log_std = actor.apply(ts.params["actor"], obs_n)
+        obs_norm = train_state.obs_stats.normalise(env_state.obs["state"])
+        privileged_obs_norm = train_state.privileged_stats.normalise(
+            env_state.obs["privileged_state"])
+        mean, log_std = networks.actor.apply(params["actor"], obs_norm)
         action = mean + jnp.exp(log_std) * jax.random.normal(k_action, mean.shape)
         force, d_sample, d_log_prob = disturbance_force(
-            args, disturber_net, ts.disturber_params, privileged_n, ts.iteration, k_force)
+            args, networks.disturber, train_state.disturber_params, privileged_obs_norm,
+            train_state.iteration, k_force)
 
-        finished = batched_env.step(env_state, action, force)  # s_t+1, before any reset
-        final_values = values_of(finished.obs["privileged_state"])
-        next_value, next_cost_value = bootstrap_values(*final_values, finished.info["fell"],
+        stepped = batched_env.step(env_state, action, force)  # s_t+1, before any reset
+        stepped_values = values_of(stepped.obs["privileged_state"])
+        next_value, next_cost_value = bootstrap_values(*stepped_values, stepped.info["fell"],
                                                        worst_cost_to_go(args))
         # continue from s_t+1, or from the fresh draw where the episode ended
-        next_state, next_values = tree_where(finished.done > 0, (fresh, fresh_values),
-                                             (finished, final_values))
+        next_state, next_values = tree_where(stepped.done > 0, (pool, pool_values),
+                                             (stepped, stepped_values))
 
         transition = Transition(
             obs=env_state.obs["state"],
@@ -546,38 +478,42 @@ def rollout(args, batched_env, networks, ts: TrainState):
             cost_value=cost_value,
             next_value=next_value,
             next_cost_value=next_cost_value,
-            reward=finished.reward,
-            cost=finished.info["cost"],
-            done=finished.done,
-            force_norm=jnp.linalg.norm(finished.info["disturbance"], axis=-1)
+            reward=stepped.reward,
+            cost=stepped.info["cost"],
+            done=stepped.done,
+            force_norm=jnp.linalg.norm(stepped.info["disturbance"], axis=-1)
             / max(args.max_force, 1e-9),
             disturber_sample=d_sample,
             disturber_log_prob=d_log_prob,
         )
-        episode_return = episode_return + finished.reward
+        episode_return = episode_return + stepped.reward
         episode_length = episode_length + 1
         # info["stood_up"] drops to 0 on a fall, so the episode keeps its own "ever stood up"
-        episode_stood_up = jnp.maximum(episode_stood_up, finished.info["stood_up"])
-        ended = (finished.done, episode_return, episode_length, finished.info["fell"],
-                 episode_stood_up, finished.info["stood_up"], finished.info["task_reward"],
-                 finished.metrics)
-        episode_return = episode_return * (1.0 - finished.done)
-        episode_length = episode_length * (1.0 - finished.done)
-        episode_stood_up = episode_stood_up * (1.0 - finished.done)
+        episode_stood_up = jnp.maximum(episode_stood_up, stepped.info["stood_up"])
+        ends = EpisodeEnds(done=stepped.done, episode_return=episode_return,
+                           episode_length=episode_length, fell=stepped.info["fell"],
+                           episode_stood_up=episode_stood_up, stood_up=stepped.info["stood_up"],
+                           task_reward=stepped.info["task_reward"], reward_terms=stepped.metrics)
+        episode_return = episode_return * (1.0 - stepped.done)
+        episode_length = episode_length * (1.0 - stepped.done)
+        episode_stood_up = episode_stood_up * (1.0 - stepped.done)
         return (next_state, next_values, episode_return, episode_length, episode_stood_up,
-                rng), (transition, ended)
+                rng), (transition, ends)
 
-    carry = (ts.env_state, values_of(ts.env_state.obs["privileged_state"]), ts.episode_return,
-             ts.episode_length, ts.episode_stood_up, rng)
+    carry = (train_state.env_state, values_of(train_state.env_state.obs["privileged_state"]),
+             train_state.episode_return, train_state.episode_length,
+             train_state.episode_stood_up, rng)
     (env_state, _, episode_return, episode_length, episode_stood_up, rng), (
-        transitions, ended) = jax.lax.scan(step, carry, None, length=args.rollout_length)
-    ts = ts.replace(env_state=env_state, episode_return=episode_return,
-                    episode_length=episode_length, episode_stood_up=episode_stood_up, rng=rng)
-    return ts, transitions, ended
+        transitions, ends) = jax.lax.scan(step, carry, None, length=args.rollout_length)
+    train_state = train_state.replace(env_state=env_state, episode_return=episode_return,
+                                      episode_length=episode_length,
+                                      episode_stood_up=episode_stood_up, rng=rng)
+    return train_state, transitions, ends
 
 
 # ---------------------------------------------------------------------------------------------
-# Advantages: one GAE, used for the reward (A, targets of V) and for the cost (targets of V_cost)
+# Advantages: one GAE, used for the reward (A, targets of V), for the cost (targets of V_cost)
+# and for the disturber's return (Eq. 8)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -605,17 +541,6 @@ def normalise(x):
     return (x - x.mean()) / (x.std() + 1e-8)
 
 
-# ---------------------------------------------------------------------------------------------
-# Losses
-# ---------------------------------------------------------------------------------------------
-
-
-def clipped_surrogate(ratio, advantage, clip_coef):
-    """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
-    return jnp.mean(jnp.minimum(ratio * advantage,
-                                jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
-
-
 def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
     """h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1): the per-step H-infinity
     constraint of Section 4.2 (the "flexible substitute", required > 0 on average). After a
@@ -623,59 +548,7 @@ def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
     return eta * force_norm - cost + cost_value - next_cost_value
 
 
-def hinf_loss(ratio, h, clip_coef):
-    """L_Hinf(pi) = E[eta ||d|| - C_pi + V_cost(s) - V_cost(s')], made a function of pi.
-
-    The paper writes L_Hinf with C_pi, which depends on pi only through the actions taken, so
-    as written it has no gradient. As PPO does for the advantage, the per-step h_t of the
-    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way.
-    update() passes h_t normalised over the rollout (see there); the dual step of lambda uses
-    the raw mean of h_t.
-    """
-    return clipped_surrogate(ratio, h, clip_coef)
-
-
-def clipped_value_loss(value, old_value, target, clip_coef):
-    clipped = old_value + jnp.clip(value - old_value, -clip_coef, clip_coef)
-    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
-
-
-def actor_critic_loss(params, batch, networks, ts_stats, lam, args):
-    """-(L_PPO_actor + lambda L_Hinf) + value losses - entropy bonus, on one minibatch
-    (Eq. 12: pi = argmax L_PPO_actor(pi) + lambda L_Hinf(pi))."""
-    actor, critic, cost_critic, _ = networks
-    obs_stats, privileged_stats = ts_stats
-    obs_n = obs_stats.normalise(batch["obs"])
-    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
-    mean, log_std = actor.apply(params["actor"], obs_n)
-    log_prob = gaussian_log_prob(batch["action"], mean, log_std)
-    ratio = jnp.exp(log_prob - batch["log_prob"])
-    ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
-    entropy = jnp.mean(gaussian_entropy(log_std))
-    objective = ppo_objective
-    metrics = {}
-    if args.hinf_loss:
-        l_hinf = hinf_loss(ratio, batch["h"], args.clip_coef)
-        objective = ppo_objective + lam * l_hinf
-        metrics.update(l_hinf_surrogate=l_hinf)
-
-    value = critic.apply(params["critic"], privileged_n)
-    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
-    cost_value_loss = 0.0
-    if uses_cost_critic(args):  # in units of worst_cost_to_go, as the network predicts it
-        scale = worst_cost_to_go(args)
-        cost_value_loss = clipped_value_loss(
-            cost_critic.apply(params["cost_critic"], privileged_n), batch["cost_value"] / scale,
-            batch["cost_return"] / scale, args.clip_coef)
-        metrics.update(cost_value_loss=cost_value_loss)
-    loss = -objective + args.vf_coef * (value_loss + cost_value_loss) - args.ent_coef * entropy
-    kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
-    metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
-                   clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
-    return loss, metrics
-
-
-def disturber_advantage(tr: Transition, eta, args: Args):
+def disturber_advantage(transitions: Transition, eta, args: Args):
     """The disturber's advantage for Eq. 8, maximise E[sum_t gamma_2^t (C_t - eta ||d_t||)]:
     GAE with gamma_2 over its reward C_t - eta ||d_t||, with V_cost as its value function (the
     paper's "value function of the disturber") and a fall's absorbing maximum cost
@@ -687,58 +560,17 @@ def disturber_advantage(tr: Transition, eta, args: Args):
     taught the disturber to stop pushing; "one-step decision problem" (Section 4.1) describes d
     as a map from state to force, not its horizon.
     """
+    tr = transitions
     advantage, _ = gae(tr.cost - eta * tr.force_norm, tr.cost_value, tr.next_cost_value,
                        tr.done, args.cost_gamma, args.gae_lambda)
     return advantage
 
 
-def disturber_loss(disturber_params, batch, disturber_net, privileged_stats, args):
-    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
-    disturber_advantage)."""
-    privileged_n = privileged_stats.normalise(batch["privileged_obs"])
-    mean, log_std = disturber_net.apply(disturber_params, privileged_n)
-    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
-    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
-    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
-    entropy = jnp.mean(gaussian_entropy(log_std))
-    loss = -objective - args.disturber_ent_coef * entropy
-    return loss, {"disturber_objective": objective, "disturber_entropy": entropy}
-
-
-# ---------------------------------------------------------------------------------------------
-# Update: epochs x minibatches, then the dual step for lambda and the eta average
-# ---------------------------------------------------------------------------------------------
-
-
-def adapt_learning_rate(learning_rate, kl, desired_kl):
-    """The lab's adaptive-KL schedule: /1.5 when KL > 2 x target, x1.5 when KL < target / 2."""
-    if not desired_kl > 0:
-        return learning_rate
-    learning_rate = jnp.where(kl > 2.0 * desired_kl, learning_rate / 1.5, learning_rate)
-    learning_rate = jnp.where(kl < 0.5 * desired_kl, learning_rate * 1.5, learning_rate)
-    return jnp.clip(learning_rate, 1e-5, 1e-2)
-
-
-def dual_update(lam, mean_h, alpha, lambda_max):
-    """lambda <- lambda - alpha L_Hinf (Algorithm 1), kept in [0, lambda_max]: dual gradient
-    descent grows lambda while the constraint E[h] > 0 is violated and shrinks it while it
-    holds. The bound keeps a long violation (E[h] < 0 for many iterations) from making the
-    H-infinity term outweigh the task's advantage without limit."""
-    return jnp.clip(lam - alpha * mean_h, 0.0, lambda_max)
-
-
-def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
-    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
-    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
-    skipped = force_norm_sum < min_mean_force_norm * num_steps
-    ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
-    return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
-
-
-def training_batch(args: Args, tr: Transition, eta):
+def training_batch(args: Args, transitions: Transition, eta):
     """Algorithm 1's "compute advantage estimation", for the reward (A, V's targets), the cost
     (V_cost's targets), the H-infinity term h_t and the disturber's return. Returns (the
     update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda)."""
+    tr = transitions
     advantages, returns = gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
                               args.gae_lambda)
     batch = {
@@ -767,13 +599,128 @@ def training_batch(args: Args, tr: Transition, eta):
     return batch, h
 
 
-def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: Transition):
-    """PPO on the actor and critics, PPO on the disturber, then lambda and eta."""
-    _, _, _, disturber_net = networks
-    batch, h = training_batch(args, tr, ts.eta)
+# ---------------------------------------------------------------------------------------------
+# Losses
+# ---------------------------------------------------------------------------------------------
+
+
+def clipped_surrogate(ratio, advantage, clip_coef):
+    """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
+    return jnp.mean(jnp.minimum(ratio * advantage,
+                                jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
+
+
+def hinf_loss(ratio, h, clip_coef):
+    """L_Hinf(pi) = E[eta ||d|| - C_pi + V_cost(s) - V_cost(s')], made a function of pi.
+
+    The paper writes L_Hinf with C_pi, which depends on pi only through the actions taken, so
+    as written it has no gradient. As PPO does for the advantage, the per-step h_t of the
+    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way.
+    training_batch passes h_t normalised over the rollout (see there); the dual step of lambda
+    uses the raw mean of h_t.
+    """
+    return clipped_surrogate(ratio, h, clip_coef)
+
+
+def clipped_value_loss(value, old_value, target, clip_coef):
+    clipped = old_value + jnp.clip(value - old_value, -clip_coef, clip_coef)
+    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
+
+
+def actor_critic_loss(params, batch, networks: Networks, stats, lam, args):
+    """-(L_PPO_actor + lambda L_Hinf) + value losses - entropy bonus, on one minibatch
+    (Eq. 12: pi = argmax L_PPO_actor(pi) + lambda L_Hinf(pi)). stats: (obs_stats,
+    privileged_stats)."""
+    obs_stats, privileged_stats = stats
+    obs_norm = obs_stats.normalise(batch["obs"])
+    privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
+    mean, log_std = networks.actor.apply(params["actor"], obs_norm)
+    log_prob = gaussian_log_prob(batch["action"], mean, log_std)
+    ratio = jnp.exp(log_prob - batch["log_prob"])
+    ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    objective = ppo_objective
+    metrics = {}
+    if args.hinf_loss:
+        l_hinf = hinf_loss(ratio, batch["h"], args.clip_coef)
+        objective = ppo_objective + lam * l_hinf
+        metrics.update(l_hinf_surrogate=l_hinf)
+
+    value = networks.critic.apply(params["critic"], privileged_obs_norm)
+    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
+    cost_value_loss = 0.0
+    if uses_cost_critic(args):  # in units of worst_cost_to_go, as the network predicts it
+        scale = worst_cost_to_go(args)
+        cost_value_loss = clipped_value_loss(
+            networks.cost_critic.apply(params["cost_critic"], privileged_obs_norm),
+            batch["cost_value"] / scale, batch["cost_return"] / scale, args.clip_coef)
+        metrics.update(cost_value_loss=cost_value_loss)
+    loss = -objective + args.vf_coef * (value_loss + cost_value_loss) - args.ent_coef * entropy
+    kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
+    metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
+                   clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
+    return loss, metrics
+
+
+def disturber_loss(disturber_params, batch, disturber, privileged_stats, args):
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
+    disturber_advantage)."""
+    privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
+    mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
+    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
+    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
+    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
+    entropy = jnp.mean(gaussian_entropy(log_std))
+    loss = -objective - args.disturber_ent_coef * entropy
+    return loss, {"disturber_objective": objective, "disturber_entropy": entropy}
+
+
+# ---------------------------------------------------------------------------------------------
+# Update: PPO epochs x minibatches for the actor and critics, PPO for the disturber
+# ---------------------------------------------------------------------------------------------
+
+
+def make_optimiser():
+    """Adam with the learning rate as state (for the KL schedule). Gradients reach it clipped
+    network by network (clip_each_network)."""
+    return optax.inject_hyperparams(optax.adam)
+
+
+def clip_grad_norm(grads, max_norm: float):
+    """(grads scaled down to a global norm of at most max_norm, their norm before)."""
+    norm = optax.global_norm(grads)
+    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
+
+
+def clip_each_network(grads: dict, max_norm: float):
+    """Each network's gradient (each top-level entry) clipped to max_norm on its own. Returns
+    (clipped gradients, {name: norm before clipping}). One global clip made the actor's gradient
+    depend on the critics' errors: at initialisation the norms were actor 1.6, V 0.09 and
+    V_cost 220 (C is not dt-scaled), so the actor's gradient was scaled by 1/220, by a factor
+    that then drifted as V_cost fitted (Adam's moment estimates lag such drifts)."""
+    clipped = {name: clip_grad_norm(g, max_norm) for name, g in grads.items()}
+    return ({name: g for name, (g, _) in clipped.items()},
+            {name: norm for name, (_, norm) in clipped.items()})
+
+
+def adapt_learning_rate(learning_rate, kl, desired_kl):
+    """The lab's adaptive-KL schedule: /1.5 when KL > 2 x target, x1.5 when KL < target / 2."""
+    if not desired_kl > 0:
+        return learning_rate
+    learning_rate = jnp.where(kl > 2.0 * desired_kl, learning_rate / 1.5, learning_rate)
+    learning_rate = jnp.where(kl < 0.5 * desired_kl, learning_rate * 1.5, learning_rate)
+    return jnp.clip(learning_rate, 1e-5, 1e-2)
+
+
+def update(args, networks: Networks, optimisers, train_state: TrainState, batch: dict):
+    """update_epochs passes over the rollout, each in num_minibatches minibatches: a gradient
+    step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
+    disturber. Returns (train state with the new networks, the losses' means)."""
+    optimiser, disturber_optimiser = optimisers
+    ts = train_state
     # the actor's log std is state-independent: pi_old's is the parameter before the update
-    batch["action_log_std"] = jnp.broadcast_to(
-        ts.params["actor"]["params"]["log_std"], batch["action"].shape)
+    batch = {**batch, "action_log_std": jnp.broadcast_to(
+        ts.params["actor"]["params"]["log_std"], batch["action"].shape)}
     stats = (ts.obs_stats, ts.privileged_stats)
     steps_per_minibatch = args.rollout_length // args.num_minibatches
 
@@ -782,18 +729,18 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
         grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
             params, minibatch, networks, stats, ts.lam, args)
         grads, grad_norms = clip_each_network(grads, args.max_grad_norm)
-        metrics.update({f"grad_norm/{name}": norm for name, norm in grad_norms.items()})
+        metrics.update({f"grad_norm_{name}": norm for name, norm in grad_norms.items()})
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
         opt_state.hyperparams["learning_rate"] = learning_rate
         updates, opt_state = optimiser.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         if args.disturber == "learned":
             d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, disturber_net, ts.privileged_stats, args)
+                d_params, minibatch, networks.disturber, ts.privileged_stats, args)
             d_grads, d_norm = clip_grad_norm(d_grads, args.max_grad_norm)
             d_updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
             d_params = optax.apply_updates(d_params, d_updates)
-            metrics.update(d_metrics, **{"grad_norm/disturber": d_norm})
+            metrics.update(d_metrics, grad_norm_disturber=d_norm)
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
@@ -819,92 +766,63 @@ def update(args, networks, optimiser, disturber_optimiser, ts: TrainState, tr: T
              ts.learning_rate)
     carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(epoch_rng, args.update_epochs))
     params, opt_state, d_params, d_opt_state, learning_rate = carry
-    metrics = jax.tree.map(jnp.mean, metrics)
-
-    # --- Algorithm 1, last lines: lambda's dual step and the eta average
-    mean_h = jnp.mean(h)
-    lam = dual_update(ts.lam, mean_h, args.alpha, args.lambda_max) if args.hinf_loss else ts.lam
-    eta, eta_skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
-                                  tr.cost.size, args.eta_min_force_norm)
-    if args.fixed_eta:
-        eta, eta_skipped = ts.eta, jnp.array(True)
-    metrics.update(l_hinf=mean_h, eta_update_skipped=eta_skipped.astype(jnp.float32),
-                   value_mean=jnp.mean(tr.value))
-
     ts = ts.replace(params=params, opt_state=opt_state, disturber_params=d_params,
-                    disturber_opt_state=d_opt_state, learning_rate=learning_rate, lam=lam,
-                    eta=eta, rng=rng,
-                    obs_stats=ts.obs_stats.update(tr.obs),
-                    privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
-    return ts, metrics
+                    disturber_opt_state=d_opt_state, learning_rate=learning_rate, rng=rng)
+    return ts, jax.tree.map(jnp.mean, metrics)
 
 
 # ---------------------------------------------------------------------------------------------
-# Devices: data parallel. The train step is written for the whole batch of environments; the
-# env axis is split over a mesh of devices and XLA partitions the program (every mean over the
-# batch - gradients, normalisers, advantages, eta, lambda - becomes an all-reduce). Parameters
-# are replicated, so every device holds the same values after every update.
+# Algorithm 1: one training iteration
 # ---------------------------------------------------------------------------------------------
 
 
-def connect_processes(args: Args):
-    """Multi-host: join the other processes (one per host) before any other JAX call."""
-    address = args.coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
-    if address is None:
-        return
-    num_processes = args.num_processes or int(os.environ.get("JAX_NUM_PROCESSES", "0"))
-    process_id = args.process_id if args.process_id is not None else int(
-        os.environ.get("JAX_PROCESS_ID", "-1"))
-    if num_processes < 1 or not 0 <= process_id < num_processes:
-        raise UserError("--coordinator-address needs --num-processes >= 1 and --process-id in "
-                        f"[0, num_processes), got {num_processes} and {process_id}")
-    jax.distributed.initialize(coordinator_address=address, num_processes=num_processes,
-                               process_id=process_id)
+def dual_update(lam, mean_h, alpha, lambda_max):
+    """lambda <- lambda - alpha L_Hinf (Algorithm 1), kept in [0, lambda_max]: dual gradient
+    descent grows lambda while the constraint E[h] > 0 is violated and shrinks it while it
+    holds. The bound keeps a long violation (E[h] < 0 for many iterations) from making the
+    H-infinity term outweigh the task's advantage without limit."""
+    return jnp.clip(lam - alpha * mean_h, 0.0, lambda_max)
 
 
-def make_mesh(args: Args) -> Mesh:
-    """The first --num-devices devices (all by default) as one "envs" axis."""
-    devices = jax.devices()  # every process's devices, in the same order on all of them
-    count = args.num_devices or len(devices)
-    if count > len(devices):
-        raise UserError(f"--num-devices: {count} requested, {len(devices)} available")
-    if args.num_envs % count:
-        raise UserError(f"--num-envs: {args.num_envs} does not split over {count} devices")
-    if args.impl == "warp" and count > 1:  # Warp's shared contact buffer has no env axis
-        raise UserError(f"--impl warp: runs on one device for now ({count} requested); "
-                        "add --num-devices 1")
-    return Mesh(np.array(devices[:count]), ("envs",))
+def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
+    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    skipped = force_norm_sum < min_mean_force_norm * num_steps
+    ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
+    return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
 
 
-def train_state_sharding(ts_shapes, mesh: Mesh):
-    """Per-env arrays (env_state, the episode sums) split on their first axis; all the rest
-    (networks, optimisers, normalisers, eta, lambda, rng) replicated."""
-    split = NamedSharding(mesh, PartitionSpec("envs"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    sharding = jax.tree.map(lambda _: replicated, ts_shapes)
-    per_env = ("env_state", "episode_return", "episode_length", "episode_stood_up")
-    return sharding.replace(**{name: jax.tree.map(lambda _: split, getattr(ts_shapes, name))
-                               for name in per_env})
+def train_step(args, batched_env, networks: Networks, optimisers, train_state: TrainState):
+    """One iteration of Algorithm 1. Returns (the next train state, the iteration's metrics)."""
+    # Roll out pi_old and d_old: transitions (s, a, d, R, C, s') of every environment
+    rollout_log_std = train_state.disturber_params["params"]["log_std"]  # d_old's
+    train_state, transitions, ends = rollout(args, batched_env, networks, train_state)
 
+    # Compute advantage estimation: A for the reward, V_cost's targets, h_t, the disturber's
+    batch, h = training_batch(args, transitions, train_state.eta)
 
-def to_devices(tree, sharding):
-    """Host arrays -> arrays laid out by sharding (each process builds only its own shards)."""
-    def put(x, s):
-        x = np.asarray(x)
-        return jax.make_array_from_callback(x.shape, s, lambda index: x[index])
-    return jax.tree.map(put, tree, sharding)
+    # Update pi (PPO + lambda L_Hinf), V and V_cost, and the disturber (PPO on C - eta ||d||)
+    train_state, losses = update(args, networks, optimisers, train_state, batch)
 
+    # lambda <- lambda - alpha L_Hinf: dual gradient descent on the H-infinity constraint
+    l_hinf = jnp.mean(h)
+    lam = (dual_update(train_state.lam, l_hinf, args.alpha, args.lambda_max) if args.hinf_loss
+           else train_state.lam)
 
-def to_host(tree):
-    """Arrays -> numpy, whole (with several processes, gathered from all of them)."""
-    if jax.process_count() > 1:
-        return multihost_utils.process_allgather(tree, tiled=True)
-    return jax.device_get(tree)
+    # eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (or held with --fixed-eta)
+    eta, eta_skipped = eta_update(train_state.eta, jnp.sum(transitions.cost),
+                                  jnp.sum(transitions.force_norm), transitions.cost.size,
+                                  args.eta_min_force_norm)
+    if args.fixed_eta:
+        eta, eta_skipped = train_state.eta, jnp.array(True)
 
-
-# ---------------------------------------------------------------------------------------------
-# Train step: rollout + advantages + update, jitted once
-# ---------------------------------------------------------------------------------------------
+    train_state = train_state.replace(
+        lam=lam, eta=eta, iteration=train_state.iteration + 1,
+        obs_stats=train_state.obs_stats.update(transitions.obs),
+        privileged_stats=train_state.privileged_stats.update(transitions.privileged_obs))
+    metrics = iteration_metrics(args, batched_env.env.dt, train_state, transitions, ends,
+                                losses, l_hinf, eta_skipped, rollout_log_std)
+    return train_state, metrics
 
 
 def push_and_noise(disturber_sample, log_std, max_force):
@@ -919,80 +837,91 @@ def push_and_noise(disturber_sample, log_std, max_force):
             jnp.mean(jnp.exp(log_std)) * max_force)
 
 
-def make_train_step(args, batched_env, networks, optimiser, disturber_optimiser, sharding):
-    def train_step(ts: TrainState):
-        ts, transitions, ended = rollout(args, batched_env, networks, ts)
-        rollout_log_std = ts.disturber_params["params"]["log_std"]  # d_old's
-        ts, metrics = update(args, networks, optimiser, disturber_optimiser, ts, transitions)
-        (done, episode_return, episode_length, fell, episode_stood_up, stood_up, task_reward,
-         reward_terms) = ended
-        episodes = jnp.sum(done)
+def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
+                      eta_skipped, rollout_log_std):
+    """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
+    and "finite": False when a network, eta, lambda or a loss is NaN or inf (the loop stops)."""
+    episodes = jnp.sum(ends.done)
 
-        def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
-            return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
+    def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
+        return jnp.where(episodes > 0, jnp.sum(x * ends.done) / jnp.maximum(episodes, 1.0),
+                         jnp.nan)
 
-        finite = jnp.array(True)  # the networks, eta, lambda and the losses
-        for leaf in jax.tree.leaves((ts.params, ts.disturber_params, ts.eta, ts.lam,
-                                     metrics["value_loss"], metrics.get("cost_value_loss", 0.0))):
-            finite &= jnp.all(jnp.isfinite(leaf))
-        metrics.update(
-            episodes=episodes,
-            episode_return=per_episode(episode_return),
-            episode_length_s=per_episode(episode_length) * batched_env.env.dt,
-            fall_fraction=per_episode(fell),  # = falls per episode: a fall ends the episode
-            episode_stood_up=per_episode(episode_stood_up),  # ended episodes that stood up
-            reward=jnp.mean(transitions.reward),
-            task_reward=jnp.mean(task_reward),
-            stood_up=jnp.mean(stood_up),  # fraction of env steps up on the hind legs
-            # Table 1's r_ori in [0, 1] (1: body x-axis along v*), from its dt-scaled term
-            r_ori=jnp.mean(reward_terms["orientation"])
-            / (REWARD_SCALES["orientation"] * batched_env.env.dt),
-            cost=jnp.mean(transitions.cost),
-            force_N=jnp.mean(transitions.force_norm) * args.max_force,
-            eta=ts.eta,
-            lam=ts.lam,
-            learning_rate=ts.learning_rate,
-            finite=finite,
-        )
-        if args.disturber == "learned":
-            metrics["push_N"], metrics["push_noise_N"] = push_and_noise(
-                transitions.disturber_sample, rollout_log_std, args.max_force)
-        # each Table 1 term's mean contribution per step (scale x dt x term)
-        metrics.update({f"reward_terms/{name}": jnp.mean(value)
-                        for name, value in reward_terms.items()})
-        return ts.replace(iteration=ts.iteration + 1), metrics
+    charts = {
+        "episodes": episodes,
+        "episode_return": per_episode(ends.episode_return),
+        "episode_length_s": per_episode(ends.episode_length) * dt,
+        "fall_fraction": per_episode(ends.fell),  # = falls per episode: a fall ends the episode
+        "episode_stood_up": per_episode(ends.episode_stood_up),  # ended episodes that stood up
+        "stood_up": jnp.mean(ends.stood_up),  # fraction of env steps up on the hind legs
+        # Table 1's r_ori in [0, 1] (1: body x-axis along v*), from its dt-scaled term
+        "r_ori": jnp.mean(ends.reward_terms["orientation"]) / (REWARD_SCALES["orientation"] * dt),
+        "reward": jnp.mean(transitions.reward),
+        "task_reward": jnp.mean(ends.task_reward),
+        "cost": jnp.mean(transitions.cost),
+        "learning_rate": train_state.learning_rate,
+        "value_mean": jnp.mean(transitions.value),
+    }
+    hinf = {
+        "eta": train_state.eta,
+        "lambda": train_state.lam,
+        "l_hinf": l_hinf,
+        "force_N": jnp.mean(transitions.force_norm) * args.max_force,
+        "eta_update_skipped": eta_skipped.astype(jnp.float32),
+    }
+    if "l_hinf_surrogate" in losses:
+        hinf["l_hinf_surrogate"] = losses.pop("l_hinf_surrogate")
+    if args.disturber == "learned":
+        hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+            transitions.disturber_sample, rollout_log_std, args.max_force)
+    reward_terms = {name: jnp.mean(value) for name, value in ends.reward_terms.items()}
+    metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf,
+                                        "reward_terms": reward_terms})
+    finite = jnp.array(True)
+    for leaf in jax.tree.leaves((train_state.params, train_state.disturber_params,
+                                 train_state.eta, train_state.lam, losses["value_loss"],
+                                 losses.get("cost_value_loss", 0.0))):
+        finite &= jnp.all(jnp.isfinite(leaf))
+    metrics["finite"] = finite
+    return metrics
 
-    replicated = NamedSharding(jax.tree.leaves(sharding)[0].mesh, PartitionSpec())
-    return jax.jit(train_step, out_shardings=(sharding, replicated), donate_argnums=0)
+
+# ---------------------------------------------------------------------------------------------
+# Setup: the env, networks and optimisers of a run, the initial state, the jitted step
+# ---------------------------------------------------------------------------------------------
 
 
 def make_training(args: Args):
     """The env, its batched wrapper, the four networks and the two optimisers of a run."""
-    env = A1BipedEnv(A1BipedConfig(max_force=args.max_force,
-                                   episode_length_s=args.episode_length_s, impl=args.impl,
-                                   naconmax=legged.WARP_CONTACTS_PER_ENV * args.num_envs))
+    try:
+        env = A1BipedEnv(A1BipedConfig(
+            max_force=args.max_force, episode_length_s=args.episode_length_s, impl=args.impl,
+            naconmax=legged.WARP_CONTACTS_PER_ENV * args.num_envs))
+    except ValueError as error:  # a setting the env's config refuses
+        raise UserError(str(error)) from None
     batched_env = BatchedEnv(env, args.num_envs)
     networks = make_networks(args, env)
-    optimiser = make_optimiser()(learning_rate=args.learning_rate)
-    disturber_optimiser = make_optimiser()(learning_rate=args.disturber_learning_rate)
-    return env, batched_env, networks, optimiser, disturber_optimiser
+    optimisers = (make_optimiser()(learning_rate=args.learning_rate),
+                  make_optimiser()(learning_rate=args.disturber_learning_rate))
+    return env, batched_env, networks, optimisers
 
 
-def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser, mesh):
-    """The initial state, laid out over the mesh, and that layout (train_state_sharding)."""
+def init_train_state(args, batched_env, networks: Networks, optimisers, mesh):
+    """The initial state, laid out over the mesh, and that layout."""
+    optimiser, disturber_optimiser = optimisers
+
     def init() -> TrainState:
-        actor, critic, cost_critic, disturber_net = networks
         sizes = batched_env.env.observation_size
         obs_size, privileged_size = sizes["state"][0], sizes["privileged_state"][0]
         rng = jax.random.PRNGKey(args.seed)
         rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
         k_env, k_clock = jax.random.split(k_env)
         params = {
-            "actor": actor.init(k_actor, jnp.zeros((1, obs_size))),
-            "critic": critic.init(k_critic, jnp.zeros((1, privileged_size))),
-            "cost_critic": cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
+            "actor": networks.actor.init(k_actor, jnp.zeros((1, obs_size))),
+            "critic": networks.critic.init(k_critic, jnp.zeros((1, privileged_size))),
+            "cost_critic": networks.cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
         }
-        disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
+        disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
         return TrainState(
             params=params,
             opt_state=optimiser.init(params),
@@ -1013,12 +942,21 @@ def init_train_state(args, batched_env, networks, optimiser, disturber_optimiser
             rng=rng,
         )
 
-    sharding = train_state_sharding(jax.eval_shape(init), mesh)
+    sharding = run_utils.state_sharding(jax.eval_shape(init), mesh, PER_ENV_FIELDS)
     return jax.jit(init, out_shardings=sharding)(), sharding
 
 
+def make_train_step(args, batched_env, networks: Networks, optimisers, sharding):
+    """train_step, jitted once, its state donated and laid out over the devices (data
+    parallel: the env axis split, everything else replicated)."""
+    def step(train_state):
+        return train_step(args, batched_env, networks, optimisers, train_state)
+    return jax.jit(step, out_shardings=(sharding, run_utils.replicated_like(sharding)),
+                   donate_argnums=0)
+
+
 # ---------------------------------------------------------------------------------------------
-# Logging and checkpoints
+# Logging
 # ---------------------------------------------------------------------------------------------
 
 
@@ -1029,7 +967,7 @@ def show(value, spec: str) -> str:
 
 class Logger:
     """One line to stdout every log_every iterations, every iteration to
-    runs/{run_name}/metrics.jsonl, and to wandb with --track."""
+    runs/{run_name}/metrics.jsonl, and to wandb with --track, under the same keys."""
 
     def __init__(self, args: Args, run_dir: str, write: bool = True):
         self.args = args
@@ -1055,13 +993,14 @@ class Logger:
                 return show(metrics.get(key), spec)
 
             print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{v('steps_per_s', '7,.0f')} sps | return {v('episode_return', '6.2f')} | "
-                  f"len {v('episode_length_s', '5.1f')} s | up {v('stood_up', '.2f')} | r_ori "
-                  f"{v('r_ori', '.3f')} | task {v('task_reward', '.3f')} | cost {v('cost', '.3f')}"
-                  f" | |d| {v('force_N', '4.1f')} N (push {v('push_N', '4.1f')}) | eta "
-                  f"{v('eta', '.3f')} | lambda "
-                  f"{v('lam', '.3f')} | L_Hinf {v('l_hinf', '+.3f')} | kl {v('kl', '.4f')}",
-                  flush=True)
+                  f"{v('charts/steps_per_s', '7,.0f')} sps | return "
+                  f"{v('charts/episode_return', '6.2f')} | len "
+                  f"{v('charts/episode_length_s', '5.1f')} s | up {v('charts/stood_up', '.2f')} | "
+                  f"r_ori {v('charts/r_ori', '.3f')} | task {v('charts/task_reward', '.3f')} | "
+                  f"cost {v('charts/cost', '.3f')} | |d| {v('hinf/force_N', '4.1f')} N (push "
+                  f"{v('hinf/push_N', '4.1f')}) | eta {v('hinf/eta', '.3f')} | lambda "
+                  f"{v('hinf/lambda', '.3f')} | L_Hinf {v('hinf/l_hinf', '+.3f')} | kl "
+                  f"{v('losses/kl', '.4f')}", flush=True)
 
     def close(self):
         self.file.close()
@@ -1069,203 +1008,138 @@ class Logger:
             self.wandb.finish()
 
 
-def flatten_with_names(tree) -> dict:
-    return {jax.tree_util.keystr(path): np.asarray(leaf)
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+# ---------------------------------------------------------------------------------------------
+# Flags, policy file, main
+# ---------------------------------------------------------------------------------------------
 
 
-def write_npz(path: str, arrays: dict):
-    """Plain arrays in one .npz (no pickle), written to a temporary file and then renamed, so
-    that a run killed while saving keeps its previous file."""
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+def validate(args: Args) -> Args:
+    """Resolve --variant and turn every bad flag or combination into one readable error."""
+    if args.variant is not None:
+        run_utils.check_choice(args.variant, VARIANTS, "variant", "variant")
+        args.disturber, args.hinf_loss = VARIANTS[args.variant]
+    run_utils.check_finite(args)
+    run_utils.check_choice(args.disturber, DISTURBERS, "disturber", "disturber")
+    run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
+    check_bounds(args, ("eta",), 0.0, low_open=True)
+    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
+                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm"), 0.0)
+    if args.disturber != "none" and args.max_force == 0:
+        raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; "
+                        "use --disturber none")
+    if not args.lambda_max >= args.lambda_init:
+        raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
+                        f"got {args.lambda_max}")
+    check_bounds(args, ("gamma", "gae_lambda"), 0.0, 1.0)
+    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
+    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
+    run_utils.check_layers(args, ("actor_hidden", "critic_hidden"))
+    if args.force_curriculum_iterations is None:
+        args.force_curriculum_iterations = args.iterations
+    check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
+                        "num_minibatches", "log_every", "save_every",
+                        "force_curriculum_iterations"), 1)
+    if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
+                        f"--rollout-length {args.rollout_length}")
+    check_bounds(args, ("num_devices",), 0)
+    check_bounds(args, ("learning_rate", "disturber_learning_rate", "clip_coef",
+                        "init_action_std", "disturber_init_std", "episode_length_s",
+                        "max_grad_norm"), 0.0, low_open=True)
+    if args.impl == "warp":
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            raise UserError("--impl warp: needs warp-lang "
+                            "(pip install -r requirements-warp.txt)") from None
+    if args.run_name is None:
+        variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
+        args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
+    run_utils.check_run_name(args.run_name)
+    return args
 
 
-def read_npz(path: str) -> dict:
-    if not os.path.isfile(path):
-        raise UserError(f"--resume: no checkpoint at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except Exception:  # a truncated or foreign file
-        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
-
-
-def save_checkpoint(path: str, ts: TrainState, args: Args):
-    """Everything needed to resume, with the run's arguments as a JSON string."""
-    arrays = flatten_with_names(to_host(ts))
-    arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
-    if jax.process_index() == 0:
-        write_npz(path, arrays)
-
-
-def save_policy(path: str, ts: TrainState, args: Args, env: A1BipedEnv):
+def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv):
     """Policy-only file for evaluation and export: actor weights, the actor observation's
     normaliser, and what a user needs to run it (JSON in "__meta__")."""
-    actor_params, obs_stats = to_host((ts.params["actor"], ts.obs_stats))
-    arrays = {f"actor{k}": v for k, v in flatten_with_names(actor_params).items()}
+    actor_params, obs_stats = run_utils.to_host((train_state.params["actor"],
+                                                 train_state.obs_stats))
+    arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(actor_params).items()}
     arrays["obs_mean"] = np.asarray(obs_stats.mean)
     arrays["obs_var"] = np.asarray(obs_stats.var)
     meta = {
-        "script": os.path.basename(__file__), "robot": "a1_biped", "iteration": int(ts.iteration),
+        "script": os.path.basename(__file__), "robot": "a1_biped",
+        "iteration": int(train_state.iteration),
         "actor_hidden": list(args.actor_hidden), "activation": "elu",
         "obs_size": int(env.observation_size["state"][0]), "action_size": env.action_size,
         "history_length": env.config.history_length, "action_scale": env.config.action_scale,
         "control_dt": env.dt, "normaliser_clip": 10.0,
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
     }
-    arrays["__meta__"] = np.array(json.dumps(meta))
-    if jax.process_index() == 0:
-        write_npz(path, arrays)
+    run_utils.write_npz(path, arrays, meta)
 
 
-def load_checkpoint(path: str, template: TrainState) -> TrainState:
-    """The template's leaves from a checkpoint as numpy arrays, every name and shape checked."""
-    stored = read_npz(path)
-    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    leaves = []
-    for key_path, leaf in paths:
-        name = jax.tree_util.keystr(key_path)
-        if name not in stored or stored[name].shape != np.shape(leaf):
-            raise UserError(f"--resume: {path} does not match this run's configuration "
-                            f"(entry {name!r} missing or of another shape)")
-        leaves.append(np.asarray(stored[name], dtype=leaf.dtype))
-    return jax.tree_util.tree_unflatten(treedef, leaves)
-
-
-def read_checkpoint_args(path: str) -> Args:
-    stored = read_npz(path)
-    try:
-        args = json.loads(str(stored["__args__"]))
-        args["actor_hidden"] = tuple(args["actor_hidden"])
-        args["critic_hidden"] = tuple(args["critic_hidden"])
-        return Args(**args)
-    except Exception:
-        raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
-
-
-# ---------------------------------------------------------------------------------------------
-# main
-# ---------------------------------------------------------------------------------------------
-
-
-def to_python(metrics: dict) -> dict:
-    out = {}
-    for key, value in metrics.items():
-        value = float(value)
-        out[key] = value if math.isfinite(value) else None
-    return out
+# What --resume may change: how long the run goes on and where it runs; the rest is the
+# checkpoint's (run_utils.resumed_args refuses a different value).
+RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_processes",
+                     "process_id", "log_every", "save_every", "track")
 
 
 def main(args: Args) -> dict:
     """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
     if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
-        this_run = {name: getattr(args, name) for name in (
-            "resume", "iterations", "num_devices", "coordinator_address", "num_processes",
-            "process_id")}
-        args = dataclasses.replace(read_checkpoint_args(args.resume), **this_run)
+        args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
     args = validate(args)
-    connect_processes(args)
-    mesh = make_mesh(args)
-    main_process = jax.process_index() == 0  # the one that prints and writes files
-    report = print if main_process else (lambda *_, **__: None)
-    run_dir = os.path.join("runs", args.run_name)
-    if main_process:
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, "args.json"), "w") as f:
-            json.dump(dataclasses.asdict(args), f, indent=2)
+    run_utils.connect_processes(args.coordinator_address, args.num_processes, args.process_id)
+    mesh = run_utils.make_mesh(args.num_devices, args.num_envs, args.impl)
+    report = print if run_utils.is_main_process() else (lambda *_, **__: None)
+    run_dir = run_utils.prepare_run_dir(args.run_name, args, resuming=bool(args.resume))
 
-    env, batched_env, networks, optimiser, disturber_optimiser = make_training(args)
-    ts, sharding = init_train_state(args, batched_env, networks, optimiser,
-                                    disturber_optimiser, mesh)
+    env, batched_env, networks, optimisers = make_training(args)
+    train_state, sharding = init_train_state(args, batched_env, networks, optimisers, mesh)
     if args.resume:
-        ts = to_devices(load_checkpoint(args.resume, ts), sharding)
-        report(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
-    train_step = make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
-                                 sharding)
+        train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
+                                           sharding)
+        report(f"resumed from {args.resume} at iteration {int(train_state.iteration)}",
+               flush=True)
+    step = make_train_step(args, batched_env, networks, optimisers, sharding)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
     policy_path = os.path.join(run_dir, "policy.npz")
-    stop = {"signal": None}
 
-    def save(ts):
-        save_checkpoint(checkpoint_path, ts, args)
-        save_policy(policy_path, ts, args, env)
+    def save(train_state):
+        run_utils.save_checkpoint(checkpoint_path, train_state, args)
+        save_policy(policy_path, train_state, args, env)
 
-    def request_stop(signum, _frame):
-        # finish the running iteration, then save; a second Ctrl-C aborts at once
-        stop["signal"] = signum
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        report(f"signal {signum}: saving after this iteration", flush=True)
-
-    def stop_requested():  # a signal to any process stops all of them after the same iteration
-        requested = stop["signal"] is not None
-        if jax.process_count() > 1:
-            requested = bool(np.any(multihost_utils.process_allgather(np.array(requested))))
-        return requested
-
-    previous_handlers = {sig: signal.signal(sig, request_stop)
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
-    logger = Logger(args, run_dir, write=main_process)
     report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
            f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
            f"processes={jax.process_count()} -> {run_dir}", flush=True)
-    steps_per_iteration = args.num_envs * args.rollout_length
-    metrics = {}
-    start_iteration = int(ts.iteration)
-    stopped = False
+    report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}: "
+           "about 1 min on a 2-core CPU at 64 envs, 4-5 min at 4096 (on a GPU about 1-2 min); "
+           "Ctrl-C stops at once until it is done", flush=True)
+    logger = Logger(args, run_dir, write=run_utils.is_main_process())
     try:
-        while int(ts.iteration) < args.iterations and not (stopped := stop_requested()):
-            started = time.time()
-            ts, device_metrics = train_step(ts)
-            metrics = to_python(jax.device_get(device_metrics))
-            iteration = int(ts.iteration)
-            if not metrics.pop("finite"):
-                raise FloatingPointError(
-                    f"NaN or inf in losses or parameters at iteration {iteration}; stopping. "
-                    f"The last good checkpoint is {checkpoint_path} (if one was written).")
-            elapsed = time.time() - started
-            metrics.update(env_steps=iteration * steps_per_iteration,
-                           steps_per_s=steps_per_iteration / elapsed, iteration_s=elapsed)
-            if iteration == start_iteration + 1:
-                report(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
-            logger.log(iteration, metrics)
-            if iteration % args.save_every == 0 or iteration == args.iterations:
-                save(ts)
+        train_state, metrics, stopped = run_utils.train_loop(
+            step, train_state, iterations=args.iterations,
+            steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
+            save_every=args.save_every, checkpoint_path=checkpoint_path, report=report)
     finally:
-        for sig, handler in previous_handlers.items():
-            signal.signal(sig, handler)
         logger.close()
-    if stopped:
-        save(ts)
-        report(f"stopped by signal {stop['signal']} at iteration {int(ts.iteration)}; "
-               f"checkpoint saved to {checkpoint_path}", flush=True)
-    else:
-        report(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
+    if not stopped:
+        report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
                f"policy {policy_path}", flush=True)
     if metrics:
-        report(f"last iteration: stood up {show(metrics['stood_up'], '.2f')}, r_ori "
-               f"{show(metrics['r_ori'], '.3f')}, task reward {show(metrics['task_reward'], '.3f')}"
-               f", cost {show(metrics['cost'], '.3f')}, mean force "
-               f"{show(metrics['force_N'], '.1f')} N, eta {show(metrics['eta'], '.3f')}, lambda "
-               f"{show(metrics['lam'], '.3f')}", flush=True)
+        report(f"last iteration: stood up {show(metrics['charts/stood_up'], '.2f')}, r_ori "
+               f"{show(metrics['charts/r_ori'], '.3f')}, task reward "
+               f"{show(metrics['charts/task_reward'], '.3f')}, cost "
+               f"{show(metrics['charts/cost'], '.3f')}, mean force "
+               f"{show(metrics['hinf/force_N'], '.1f')} N, eta {show(metrics['hinf/eta'], '.3f')}"
+               f", lambda {show(metrics['hinf/lambda'], '.3f')}", flush=True)
     return metrics
 
 
-def cli() -> int:
-    import tyro
-
-    args = tyro.cli(Args)
-    try:
-        main(args)
-    except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except FloatingPointError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    return 0
+def cli(argv: Optional[list[str]] = None) -> int:
+    return run_utils.run_cli(main, Args, argv)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,9 @@ evaluation folders to runs/reproduce_{budget}/eval/, the figures to docs/reprodu
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib
 import json
 import os
 import subprocess
@@ -301,13 +303,46 @@ def summary_table(args: Args, where: dict) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+# the programs the steps run, by file: each checks its own flags (validate) before any work
+PROGRAMS = {"hinf_ppo_aliengo.py": "hinf_ppo_aliengo", "hinf_ppo_a1_biped.py": "hinf_ppo_a1_biped",
+            "attack_disturber.py": "attack_disturber", "evaluate.py": "evaluate"}
+
+
+def check_steps(steps: list) -> None:
+    """Every step's flags through its own program's checks, before the first step runs: a
+    mistake (an unknown terrain in --terrains, a budget that does not fit a script) is one line
+    now, not a failure after hours of training."""
+    import tyro
+
+    with contextlib.chdir(REPO):  # the steps run there; their paths are relative to it
+        for step in steps:
+            module = importlib.import_module(PROGRAMS[os.path.basename(step.command[1])])
+            try:
+                with contextlib.redirect_stderr(open(os.devnull, "w")):  # tyro's own message
+                    args = tyro.cli(module.Args, args=step.command[2:])
+                module.validate(args)
+            except SystemExit:
+                raise UserError(f"step '{step.name}': its program does not accept "
+                                f"{shell_line(step.command[2:])}") from None
+            except module.UserError as error:
+                raise UserError(f"step '{step.name}': {error}") from None
+
+
 def main(args: Args) -> int:
     if args.budget not in BUDGETS:
         raise UserError(f"--budget: choose one of {', '.join(BUDGETS)}, got {args.budget!r}")
-    if not 0.0 <= args.difficulty <= 1.0:
+    if not 0.0 <= args.difficulty <= 1.0:  # (nan fails this too)
         raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
+    if not args.terrains or len(set(args.terrains)) != len(args.terrains):
+        raise UserError(f"--terrains: give one or more different terrains, got {args.terrains}")
+    for name, value in (("seed", args.seed), ("eval_seed", args.eval_seed)):
+        if not 0 <= value < 2**32:
+            raise UserError(f"--{name.replace('_', '-')}: must be in [0, 2^32), got {value}")
     out_dir = args.out_dir or os.path.join("docs", f"reproduce_{args.budget}")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise UserError(f"--out-dir: {out_dir} is a file, not a folder")
     steps, where = plan(args)
+    check_steps(steps)
     if not where["attack_available"]:
         print("note: attack_disturber.py is not in this checkout: no attackers are trained and "
               "the attack protocol (Fig. 6) is left out", flush=True)
@@ -372,10 +407,10 @@ def write_record(args: Args, out_dir: str, timings: list, total_s: float, comple
         json.dump(record, f, indent=1)
 
 
-def cli() -> int:
+def cli(argv: Optional[list[str]] = None) -> int:
     import tyro
 
-    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
     try:
         return main(args)
     except UserError as error:

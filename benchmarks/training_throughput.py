@@ -53,17 +53,18 @@ def measure_env(num_envs: int, rollout_length: int, iterations: int, terrain: st
 def build_ours(num_envs: int, rollout_length: int, terrain: str, disturber: str = "learned",
                hinf_loss: bool = True):
     """hinf_ppo_aliengo.py's pieces at the benchmark's sizes, on one device: (args, batched
-    env, networks, optimiser, disturber optimiser, initial train state, its sharding)."""
+    env, networks, optimisers, initial train state, its sharding)."""
     import hinf_ppo_aliengo as hp
+    import run_utils
 
     args = hp.validate(hp.Args(num_envs=num_envs, rollout_length=rollout_length,
                                num_minibatches=NUM_MINIBATCHES, update_epochs=UPDATE_EPOCHS,
                                terrain=terrain, disturber=disturber, hinf_loss=hinf_loss,
                                num_devices=1, run_name="benchmark"))
-    _, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
-    ts, sharding = hp.init_train_state(args, batched_env, networks, optimiser,
-                                       disturber_optimiser, hp.make_mesh(args))
-    return args, batched_env, networks, optimiser, disturber_optimiser, ts, sharding
+    _, batched_env, networks, optimisers = hp.make_training(args)
+    ts, sharding = hp.init_train_state(args, batched_env, networks, optimisers,
+                                       run_utils.make_mesh(1, num_envs))
+    return args, batched_env, networks, optimisers, ts, sharding
 
 
 def median_seconds(fn, iterations: int) -> float:
@@ -85,10 +86,9 @@ def measure_script(num_envs: int, rollout_length: int, iterations: int, terrain:
     import hinf_ppo_aliengo as hp
 
     disturber, hinf_loss = {"ours": ("learned", True), "plain": ("none", False)}[variant]
-    args, batched_env, networks, optimiser, disturber_optimiser, ts, sharding = build_ours(
+    args, batched_env, networks, optimisers, ts, sharding = build_ours(
         num_envs, rollout_length, terrain, disturber, hinf_loss)
-    train_step = hp.make_train_step(args, batched_env, networks, optimiser,
-                                    disturber_optimiser, sharding)
+    train_step = hp.make_train_step(args, batched_env, networks, optimisers, sharding)
     t0 = time.perf_counter()
     ts, _ = jax.block_until_ready(train_step(ts))
     first_s = time.perf_counter() - t0
@@ -111,16 +111,16 @@ def measure_brax(num_envs: int, rollout_length: int, iterations: int, terrain: s
 
 
 def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terrain: str) -> dict:
-    """Ours, with its rollout and its update jitted and timed apart."""
+    """Ours, with its rollout and the rest of the iteration (advantages, the PPO epochs) jitted
+    and timed apart."""
     import jax
 
     import hinf_ppo_aliengo as hp
 
-    args, batched_env, networks, optimiser, disturber_optimiser, ts, _ = build_ours(
-        num_envs, rollout_length, terrain)
+    args, batched_env, networks, optimisers, ts, _ = build_ours(num_envs, rollout_length, terrain)
     rollout = jax.jit(lambda ts: hp.rollout(args, batched_env, networks, ts)[:2])
-    update = jax.jit(lambda ts, tr: hp.update(args, networks, optimiser, disturber_optimiser,
-                                              ts, tr)[0])
+    update = jax.jit(lambda ts, tr: hp.update(args, networks, optimisers, ts,
+                                              hp.training_batch(args, tr, ts.eta)[0])[0])
     ts, transitions = jax.block_until_ready(rollout(ts))
     jax.block_until_ready(update(ts, transitions))
     return {"rollout_s": median_seconds(lambda: rollout(ts), iterations),

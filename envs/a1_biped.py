@@ -60,13 +60,13 @@ TERRAIN_NAMES = ("flat",)
 LEGS = ("FR", "FL", "RR", "RL")
 FRONT_LEGS = ("FR", "FL")
 JOINT_NAMES = tuple(f"{leg}_{part}_joint" for leg in LEGS for part in ("hip", "thigh", "calf"))
-# Nominal four-legged pose (rad), per leg hip, thigh, calf: legged_gym's A1 (shared/robots/a1.md).
+# Nominal four-legged pose (rad), per leg hip, thigh, calf: legged_gym's A1 (docs/robots.md, "A1").
 # Zero action holds it: the trunk settles at 0.27 m (measured, MJX, nominal gains).
 DEFAULT_JOINT_POS = np.array([0.0, 0.8, -1.5] * 2 + [0.0, 1.0, -1.5] * 2, np.float32)
-# rad/s, from shared/robots/a1.md (the model file holds ranges and torque limits).
+# rad/s, from docs/robots.md, "A1" (the model file holds ranges and torque limits).
 JOINT_VEL_LIMITS = np.full(12, 21.0, np.float32)
 
-# PD gains: Table 3's nominal, which are A1 gains (shared/notes/paper-clarifications.md);
+# PD gains: Table 3's nominal, which are A1 gains (docs/paper-readings.md);
 # Table 3's x[0.8, 1.2] multipliers apply to them.
 KP_NOMINAL = 20.0
 KD_NOMINAL = 0.5
@@ -427,6 +427,15 @@ class A1BipedEnv(Env):
         info.update(stood_up=jnp.float32(0.0), down=jnp.float32(0.0))
         metrics = {name: jnp.float32(0.0) for name in REWARD_SCALES}
         return State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
+
+    def reset_pool(self, state: State, rng: jax.Array) -> State:
+        """Fresh reset states (N, ...) for a batch of N robots in `state`, to swap in where their
+        episodes end (flat ground: no terrain curriculum, unlike AliengoEnv.reset_pool)."""
+        return jax.vmap(self.reset)(jax.random.split(rng, state.done.shape[0]))
+
+    def restart_states(self, stepped: State, pool):
+        """The pool entry each robot restarts from if its episode ended: its own draw."""
+        return pool
 
     def step(self, state: State, action: jnp.ndarray) -> State:
         c = self.config

@@ -51,7 +51,7 @@ LEGS = ("FR", "FL", "RR", "RL")
 JOINT_NAMES = tuple(f"{leg}_{part}_joint" for leg in LEGS for part in ("hip", "thigh", "calf"))
 # Nominal standing pose (rad), per leg hip, thigh, calf: thigh 0.8 front / 1.0 rear.
 DEFAULT_JOINT_POS = np.array([0.0, 0.8, -1.5] * 2 + [0.0, 1.0, -1.5] * 2, np.float32)
-# rad/s, from shared/robots/aliengo.md (the model file holds ranges and torque limits).
+# rad/s, from docs/robots.md, "Aliengo" (the model file holds ranges and torque limits).
 JOINT_VEL_LIMITS = np.array([20.0, 20.0, 15.89] * 4, np.float32)
 
 # PD gains. The paper's Table 3 nominal (Kp 20, Kd 0.5) are A1 gains: on this 22.6 kg model,
@@ -429,6 +429,38 @@ class AliengoEnv(Env):
         )
 
     # ----------------------------------------------------------------- terrain curriculum
+    # Fresh reset states for a batch of robots, drawn before their episodes end: on the
+    # curriculum, one per possible move of each robot's level (down, stay, up); the move its
+    # finished episode earns then picks one (restart_states). Drawing all three once per rollout
+    # and selecting costs far less than a reset at every step.
+    CURRICULUM_MOVES = (-1, 0, 1)
+
+    def reset_pool(self, state: State, rng: jax.Array) -> State:
+        """Reset states for a batch (N, ...) of robots in `state`: (N, ...) without the
+        curriculum, (3, N, ...) with it, on each robot's terrain column one level down, on the
+        same level and one level up (a random level above the top; terrain.next_level)."""
+        num_envs = state.done.shape[0]
+        if not self.curriculum:
+            return jax.vmap(self.reset)(jax.random.split(rng, num_envs))
+        level, column = state.info["terrain_level"], state.info["terrain_column"]  # (N,)
+        k_level, k_reset = jax.random.split(rng)
+        moves = jnp.array(self.CURRICULUM_MOVES)[:, None]  # (3, 1)
+        levels = terrain.next_level(level[None], moves, self.terrain_map.num_levels,
+                                    k_level)  # (3, N)
+        columns = jnp.broadcast_to(column, levels.shape)
+        keys = jax.random.split(k_reset, levels.shape)  # (3, N) keys
+        return jax.vmap(jax.vmap(self.reset_on_tile))(keys, levels, columns)
+
+    def restart_states(self, stepped: State, pool):
+        """Of a reset pool, the entry each robot restarts from if its episode ended in
+        `stepped` (a batch): with the curriculum, the draw on the level that episode earned.
+        pool: any pytree with the pool's leading axes (the states, and values computed of
+        them)."""
+        if not self.curriculum:
+            return pool
+        pick = jax.vmap(self.curriculum_move)(stepped) + 1  # (N,) into CURRICULUM_MOVES
+        return jax.tree.map(lambda x: x[pick, jnp.arange(pick.shape[0])], pool)
+
     def curriculum_move(self, state: State) -> jnp.ndarray:
         """-1, 0 or +1: where the episode that `state` ends moves its robot's level
         (terrain.curriculum_move on the distance from the tile centre); 0 without the

@@ -85,7 +85,7 @@ def joint_vel(joint_vel_: jnp.ndarray):
 def orientation_alignment(v_f: jnp.ndarray, v_star: jnp.ndarray):
     """r_ori = (0.5 cos_sim(v_f, v*) + 0.5)^2, in [0, 1]; 1 when the body x-axis v_f points
     along v*. The paper's literal form is (0.5 cos(v_f . v*) + 0.5)^2, which peaks when v_f is
-    perpendicular to v*; its text says cosine similarity (shared/notes/paper-clarifications.md)."""
+    perpendicular to v*; its text says cosine similarity (docs/paper-readings.md)."""
     cos_sim = jnp.sum(v_f * v_star, axis=-1) / (
         jnp.linalg.norm(v_f, axis=-1) * jnp.linalg.norm(v_star, axis=-1) + 1e-9)
     return jnp.square(0.5 * cos_sim + 0.5)
@@ -93,7 +93,7 @@ def orientation_alignment(v_f: jnp.ndarray, v_star: jnp.ndarray):
 
 def root_height(height: jnp.ndarray, cap: float):
     """min(h, cap). The paper's literal min(e^h, 0.55) is 0.55 for every h > -0.6 m, a constant
-    (shared/notes/paper-clarifications.md)."""
+    (docs/paper-readings.md)."""
     return jnp.minimum(height, cap)
 
 

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 from brax.envs.base import State
 
-from envs import disturbance
+from envs import AliengoEnv, disturbance
 
 
 def with_info(state, **updates):
@@ -70,6 +70,9 @@ class DelayedPushEnv:
     dt = 0.02
     R_task_max = 1.5
     curriculum = False
+    # the Aliengo env's reset pool (without the curriculum, one fresh draw per env)
+    reset_pool = AliengoEnv.reset_pool
+    restart_states = AliengoEnv.restart_states
 
     def __init__(self, delay=5, decay=0.5, base_cost=0.2, max_force=100.0, episode_steps=50,
                  fall_tilt=1.0):

@@ -1,4 +1,4 @@
-"""The A1 biped env (envs/a1_biped.py): the model against shared/robots/a1.md, standing on four
+"""The A1 biped env (envs/a1_biped.py): the model against docs/robots.md, "A1", standing on four
 legs, Table 1's terms by hand, r_ori, the hind-legs pose, the force interface, cost, falls and
 configuration errors.
 

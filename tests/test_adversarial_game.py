@@ -27,6 +27,7 @@ import pytest
 import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
+import run_utils
 from envs import disturbance
 from envs.policy import MLPFile
 from tests.helpers import DelayedPushEnv, gae_reference
@@ -59,13 +60,13 @@ def toy_training(script, env=None, **overrides):
     env = env or DelayedPushEnv(max_force=args.max_force)
     batched = script.BatchedEnv(env, args.num_envs)
     networks = script.make_networks(args, env)
-    optimiser = script.make_optimiser()(learning_rate=args.learning_rate)
-    d_optimiser = script.make_optimiser()(learning_rate=args.disturber_learning_rate)
-    ts, sharding = script.init_train_state(args, batched, networks, optimiser, d_optimiser,
-                                           script.make_mesh(args))
-    step = script.make_train_step(args, batched, networks, optimiser, d_optimiser, sharding)
+    optimisers = (script.make_optimiser()(learning_rate=args.learning_rate),
+                  script.make_optimiser()(learning_rate=args.disturber_learning_rate))
+    mesh = run_utils.make_mesh(args.num_devices, args.num_envs)
+    ts, sharding = script.init_train_state(args, batched, networks, optimisers, mesh)
+    step = script.make_train_step(args, batched, networks, optimisers, sharding)
     return types.SimpleNamespace(args=args, env=env, batched=batched, networks=networks,
-                                 optimiser=optimiser, d_optimiser=d_optimiser, ts=ts), step
+                                 optimisers=optimisers, ts=ts), step
 
 
 def toy_attack(env=None, **overrides):
@@ -106,12 +107,12 @@ def test_a_late_effect_is_credited_to_the_push_that_caused_it(script):
     myopic 31 -> 16 N, far-sighted 33 -> 53 N with the cost 0.39 -> 0.49."""
     myopic = play(script, 40, cost_gamma=0.0)
     far_sighted = play(script, 40, cost_gamma=0.99)
-    force_before, force_after = early_late(myopic, "force_N")
+    force_before, force_after = early_late(myopic, "hinf/force_N")
     assert force_after < 0.75 * force_before, (force_before, force_after)
-    assert myopic[-1]["eta"] > myopic[0]["eta"]
-    force_before, force_after = early_late(far_sighted, "force_N")
+    assert myopic[-1]["hinf/eta"] > myopic[0]["hinf/eta"]
+    force_before, force_after = early_late(far_sighted, "hinf/force_N")
     assert force_after > 1.25 * force_before, (force_before, force_after)
-    cost_before, cost_after = early_late(far_sighted, "cost")
+    cost_before, cost_after = early_late(far_sighted, "charts/cost")
     assert cost_after > cost_before + 0.05, (cost_before, cost_after)
 
 
@@ -348,9 +349,9 @@ def test_the_actor_critic_loss_and_its_gradient_match_the_formula(script):
 
 
 @TRAINING_SCRIPTS
-def test_update_takes_the_lambda_and_eta_steps_of_algorithm_1(script):
+def test_train_step_takes_the_lambda_and_eta_steps_of_algorithm_1(script, monkeypatch):
     """lambda <- clip(lambda - alpha mean(h)), eta <- 0.9 eta + 0.1 sum C / sum ||d||, with h,
-    sum C and sum ||d|| computed here from the rollout arrays."""
+    sum C and sum ||d|| computed here from the rollout arrays (the rollout replaced by them)."""
     toy, _ = toy_training(script, num_envs=8, rollout_length=4, num_minibatches=2,
                           alpha=0.3, lambda_init=2.0, eta=1.5)
     T, N = 4, 8
@@ -367,10 +368,18 @@ def test_update_takes_the_lambda_and_eta_steps_of_algorithm_1(script):
         reward=jax.random.uniform(k[7], (T, N)), cost=cost, done=jnp.zeros((T, N)),
         force_norm=force_norm, disturber_sample=jnp.zeros((T, N, 3)),
         disturber_log_prob=jnp.zeros((T, N)))
-    ts, metrics = jax.jit(lambda ts, tr: script.update(
-        toy.args, toy.networks, toy.optimiser, toy.d_optimiser, ts, tr))(toy.ts, tr)
+    zeros = jnp.zeros((T, N))
+    ends = script.EpisodeEnds(**{field: zeros for field in script.EpisodeEnds._fields
+                                 if field != "reward_terms"}, reward_terms={"orientation": zeros})
+    monkeypatch.setattr(script, "rollout", lambda args, batched, networks, ts: (ts, tr, ends))
+
+    def train_step(toy):
+        return jax.jit(lambda ts: script.train_step(toy.args, toy.batched, toy.networks,
+                                                    toy.optimisers, ts))(toy.ts)
+
+    ts, metrics = train_step(toy)
     h = 1.5 * force_norm - cost + cost_value - next_cost_value
-    assert float(metrics["l_hinf"]) == pytest.approx(float(jnp.mean(h)), rel=1e-5)
+    assert float(metrics["hinf/l_hinf"]) == pytest.approx(float(jnp.mean(h)), rel=1e-5)
     lam = min(max(2.0 - 0.3 * float(jnp.mean(h)), 0.0), toy.args.lambda_max)
     assert 0.0 < lam < toy.args.lambda_max  # not at a bound: the step itself is checked
     assert float(ts.lam) == pytest.approx(lam, rel=1e-5)
@@ -379,8 +388,7 @@ def test_update_takes_the_lambda_and_eta_steps_of_algorithm_1(script):
     # --fixed-eta holds it (Eq. 7's "for a given eta"); lambda still steps
     toy, _ = toy_training(script, num_envs=8, rollout_length=4, num_minibatches=2,
                           alpha=0.3, lambda_init=2.0, eta=1.5, fixed_eta=True)
-    ts, _ = jax.jit(lambda ts, tr: script.update(
-        toy.args, toy.networks, toy.optimiser, toy.d_optimiser, ts, tr))(toy.ts, tr)
+    ts, _ = train_step(toy)
     assert float(ts.eta) == 1.5 and float(ts.lam) == pytest.approx(lam, rel=1e-5)
 
 
@@ -445,9 +453,10 @@ def test_a_nan_eta_or_lambda_stops_the_run(script):
 def test_the_progress_line_shows_missing_values_as_a_dash(script, tmp_path, capsys):
     args = script.validate(script.Args(num_devices=1, log_every=1, iterations=5))
     logger = script.Logger(args, str(tmp_path))
-    metrics = {name: None for name in ("episode_return", "episode_length_s", "task_reward",
-                                       "cost", "force_N", "eta", "lam", "l_hinf", "kl",
-                                       "terrain_level", "stood_up", "r_ori", "steps_per_s")}
+    metrics = {name: None for name in (
+        "charts/episode_return", "charts/episode_length_s", "charts/task_reward", "charts/cost",
+        "hinf/force_N", "hinf/eta", "hinf/lambda", "hinf/l_hinf", "losses/kl",
+        "charts/terrain_level", "charts/stood_up", "charts/r_ori", "charts/steps_per_s")}
     logger.log(1, {**metrics, "env_steps": 100})
     logger.close()
     line = capsys.readouterr().out

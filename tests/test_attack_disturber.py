@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import attack_disturber as ad
+from tests import golden
 from envs.policy import attacker_force, load_attacker
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -88,20 +89,20 @@ def test_eta_follows_sum_cost_over_sum_force_unless_fixed():
                               jnp.full((8, 16), 0.2), jnp.zeros((8, 16, 3)), jnp.zeros((8, 16)))
     for fixed, expected in ((False, 0.9 * 1.0 + 0.1 * 3.0), (True, 1.0)):
         args, networks, optimisers, ts = fake_update_inputs(fixed_eta=fixed)
-        ts, metrics = ad.update(args, networks, optimisers, SCALE, ts, tr)
+        ts, _, skipped = ad.update(args, networks, optimisers, SCALE, ts, tr)
         assert float(ts.eta) == pytest.approx(expected, rel=1e-6)
-        assert float(metrics["eta_update_skipped"]) == float(fixed)
+        assert bool(skipped) == fixed
     # no force: the guard keeps eta
     args, networks, optimisers, ts = fake_update_inputs()
-    ts, metrics = ad.update(args, networks, optimisers, SCALE, ts,
-                            tr._replace(force_norm=jnp.zeros((8, 16))))
-    assert float(ts.eta) == 1.0 and float(metrics["eta_update_skipped"]) == 1.0
+    ts, _, skipped = ad.update(args, networks, optimisers, SCALE, ts,
+                               tr._replace(force_norm=jnp.zeros((8, 16))))
+    assert float(ts.eta) == 1.0 and bool(skipped)
     # the random references learn nothing and keep eta
     for reference in (dict(disturber="uniform"),
                       dict(disturber="uniform-direction", force_magnitude=30.0)):
         args, networks, optimisers, ts = fake_update_inputs(**reference)
         before = jax.tree.leaves((ts.disturber_params, ts.critic_params))
-        ts, _ = ad.update(args, networks, optimisers, SCALE, ts, tr)
+        ts, _, _ = ad.update(args, networks, optimisers, SCALE, ts, tr)
         assert float(ts.eta) == 1.0
         after = jax.tree.leaves((ts.disturber_params, ts.critic_params))
         assert all(np.array_equal(a, b) for a, b in zip(before, after))
@@ -185,14 +186,17 @@ def test_attacker_causes_more_cost_than_a_random_disturber_of_the_same_budget(at
     def late_mean(log, key):
         return float(np.mean([r[key] for r in log[-10:]]))
 
-    assert late_mean(uniform, "force_N") == pytest.approx(50.0, abs=3.0)  # uniform in [0, 100] N
-    assert late_mean(attack, "cost") > late_mean(uniform, "cost") + 0.1, (
-        late_mean(attack, "cost"), late_mean(uniform, "cost"))
-    assert all(0.0 < r["force_N"] <= 100.0 for r in attack)
-    assert all(r["eta"] == pytest.approx(0.05) for r in attack)  # --fixed-eta
-    for key in ("cost", "force_N", "episode_return", "task_reward", "fall_fraction",
-                "cost_per_force", "disturber_std", "steps_per_s"):
+    assert late_mean(uniform, "hinf/force_N") == pytest.approx(50.0, abs=3.0)  # U[0, 100] N
+    assert late_mean(attack, "charts/cost") > late_mean(uniform, "charts/cost") + 0.1, (
+        late_mean(attack, "charts/cost"), late_mean(uniform, "charts/cost"))
+    assert all(0.0 < r["hinf/force_N"] <= 100.0 for r in attack)
+    assert all(r["hinf/eta"] == pytest.approx(0.05) for r in attack)  # --fixed-eta
+    for key in ("charts/cost", "hinf/force_N", "charts/episode_return", "charts/task_reward",
+                "charts/fall_fraction", "hinf/cost_per_force", "hinf/disturber_std",
+                "charts/steps_per_s"):
         assert key in attack[-1]
+    # and as it did when recorded (tests/golden.py): refactors keep the numbers
+    golden.assert_matches("attack_zero_policy", attack)
 
 
 def test_the_attacker_file_loads_and_its_forces_respect_the_bound(attack_runs, workdir):
@@ -214,8 +218,10 @@ def test_the_attacker_file_loads_and_its_forces_respect_the_bound(attack_runs, w
 
 
 def test_sigterm_saves_and_the_attack_resumes(attack_runs, workdir, monkeypatch):
-    """A SIGTERM during the attack (sent to this process after its first iteration) stops it
-    after that iteration with the checkpoint and attacker.npz saved; --resume continues it."""
+    """A SIGTERM during the attack (sent to this process in its second iteration) stops it
+    after that iteration with the checkpoint and attacker.npz saved; --resume continues it.
+    (During the first iteration, the compile, a signal ends the process at once:
+    tests/test_hinf_ppo.py.)"""
     real_make_attack_step = ad.make_attack_step
 
     def make_signalling_attack_step(*a):
@@ -223,7 +229,8 @@ def test_sigterm_saves_and_the_attack_resumes(attack_runs, workdir, monkeypatch)
 
         def signalling(ts, policy_params):
             ts, metrics = step(ts, policy_params)
-            os.kill(os.getpid(), signal.SIGTERM)  # the script's handler asks it to stop
+            if int(ts.iteration) == 2:
+                os.kill(os.getpid(), signal.SIGTERM)  # the script's handler asks it to stop
             return ts, metrics
 
         return signalling
@@ -234,14 +241,14 @@ def test_sigterm_saves_and_the_attack_resumes(attack_runs, workdir, monkeypatch)
     assert signal.getsignal(signal.SIGTERM) is previous  # the handlers are restored
     checkpoint = os.path.join("runs", "sigterm", "checkpoint.npz")
     with np.load(checkpoint, allow_pickle=False) as data:
-        assert int(data[".iteration"]) == 1
-    assert load_attacker(os.path.join("runs", "sigterm", "attacker.npz")).meta["iteration"] == 1
+        assert int(data[".iteration"]) == 2
+    assert load_attacker(os.path.join("runs", "sigterm", "attacker.npz")).meta["iteration"] == 2
 
     monkeypatch.setattr(ad, "make_attack_step", real_make_attack_step)
     ad.main(ad.Args(resume=checkpoint, iterations=3))
     assert [r["iteration"] for r in read_log("sigterm")] == [1, 2, 3]
     # the resumed run continues the uninterrupted one exactly
-    timing = {"steps_per_s", "iteration_s"}
+    timing = golden.TIMING_KEYS
     for resumed, straight in zip(read_log("sigterm"), attack_runs[0][:3]):
         assert ({k: v for k, v in resumed.items() if k not in timing}
                 == {k: v for k, v in straight.items() if k not in timing})

@@ -1,15 +1,18 @@
 """Every user mistake is one clear line, before any work starts: {count} mistaken inputs to
-evaluate.py, sim2sim.py, export_policy.py and deploy/numpy_policy.py (numbers, paths, malformed
-files, unknown flags). Each must exit with code 2 without a traceback and write nothing; a
+the training scripts, attack_disturber.py, evaluate.py, sim2sim.py, export_policy.py and
+deploy/numpy_policy.py (numbers, paths, malformed files, settings that do not combine, unknown
+flags). Each must exit with code 2 without a traceback and write nothing; a
 mistake the program itself catches is exactly one stderr line `error: ...` holding the expected
 words (and the file's name, for a file), while tyro's own parse errors (a flag it does not
 know, a value of the wrong type) keep tyro's format. The files a case reads stay unchanged.
 
-Each case calls the program's command-line entry (evaluate.cli, sim2sim.main, export_policy.cli,
-deploy.numpy_policy.cli, each taking argv) in this process, from an empty working folder of its
+Each case calls the program's command-line entry (hinf_ppo_aliengo.cli, hinf_ppo_a1_biped.cli,
+attack_disturber.cli, evaluate.cli, sim2sim.main, export_policy.cli, deploy.numpy_policy.cli,
+each taking argv) in this process, from an empty working folder of its
 own, with stdout and stderr captured at the file descriptors; a process would cost about 2 s of
-imports a case. Where a case gets past every check, the first step of real work (evaluate's
-env, sim2sim's simulation) raises instead of compiling or simulating. {scripts} of the cases also
+imports a case. Where a case gets past every check, the first step of real work (the training
+scripts' and the attack's env, evaluate's env, sim2sim's simulation) raises instead of compiling
+or simulating. {scripts} of the cases also
 run the actual scripts as processes, for what only a process shows: the `__main__` paths (the
 checks before the heavy imports), the exit code and stderr of the interpreter itself.
 Malformed files are built once in a temporary folder from a valid one.
@@ -389,17 +392,134 @@ def deploy_cases() -> dict:
     return cases
 
 
+ALIENGO, BIPED, ATTACK = "hinf_ppo_aliengo.py", "hinf_ppo_a1_biped.py", "attack_disturber.py"
+
+
+def training_cases() -> dict:
+    """The two training scripts: numbers, run names, choices and combinations, resume files."""
+    cases = {}
+    for program, prefix in ((ALIENGO, "aliengo"), (BIPED, "biped")):
+        for flag, values, words in [
+                ("eta", ["nan"], "--eta: must be a finite number"),
+                ("eta", ["inf"], "--eta: must be a finite number"),
+                ("eta", ["0"], "--eta: must be > 0"),
+                ("eta", ["-1"], "--eta: must be > 0"),
+                ("max-force", ["nan"], "--max-force: must be a finite number"),
+                ("max-force", ["-5"], "--max-force: must be >= 0"),
+                ("max-force", ["0"], "--max-force: is 0 with --disturber learned"),
+                ("lambda-init", ["nan"], "--lambda-init: must be a finite number"),
+                ("lambda-init", ["-1"], "--lambda-init: must be >= 0"),
+                ("lambda-max", ["0.5"], "--lambda-max: must be >= --lambda-init"),
+                ("alpha", ["-0.1"], "--alpha: must be >= 0"),
+                ("learning-rate", ["inf"], "--learning-rate: must be a finite number"),
+                ("learning-rate", ["0"], "--learning-rate: must be > 0"),
+                ("gamma", ["-2"], "--gamma: must be in [0, 1]"),
+                ("gae-lambda", ["5"], "--gae-lambda: must be in [0, 1]"),
+                ("cost-gamma", ["1"], "--cost-gamma: must be in [0, 1)"),
+                ("episode-length-s", ["inf"], "--episode-length-s: must be a finite number"),
+                ("episode-length-s", ["0"], "--episode-length-s: must be > 0"),
+                ("actor-hidden", ["0"], "--actor-hidden: needs one or more layer widths >= 1"),
+                ("critic-hidden", ["64", "0"], "--critic-hidden: needs one or more layer"),
+                ("num-envs", ["0"], "--num-envs: must be >= 1"),
+                ("iterations", ["-3"], "--iterations: must be >= 1"),
+                ("rollout-length", ["5"], "--num-minibatches: 4 does not divide"),
+                ("max-grad-norm", ["0"], "--max-grad-norm: must be > 0"),
+                ("desired-kl", ["-0.01"], "--desired-kl: must be >= 0"),
+                ("num-devices", ["64"], "--num-devices: 64 requested"),
+                ("variant", ["best"], "--variant: unknown variant 'best'"),
+                ("disturber", ["wind"], "--disturber: unknown disturber 'wind'"),
+                ("impl", ["cuda"], "--impl: unknown MJX implementation 'cuda'"),
+                ("run-name", [".."], "--run-name: must be one folder name under runs/"),
+                ("run-name", ["a/b"], "--run-name: must be one folder name under runs/"),
+                ("run-name", [""], "--run-name: must be one folder name under runs/"),
+                ("run-name", ["x" * 300], "--run-name: too long"),
+                ("resume", ["{w}/missing.npz"], "--resume: no checkpoint at"),
+                ("resume", ["{f}/a_file.txt"], "is not a checkpoint written by this script"),
+                ("resume", ["{f}/good/policy.npz"], "is not a checkpoint written by this script"),
+                # tyro's own parse errors
+                ("num-envs", ["many"], TYRO), ("eta", ["high"], TYRO), ("bogus", ["1"], TYRO)]:
+            cases[f"{prefix}-{flag}-{'_'.join(values)}"] = (program, [f"--{flag}", *values], words)
+    cases["aliengo-terrain-moon"] = (ALIENGO, ["--terrain", "moon"], "--terrain: unknown terrain")
+    cases["aliengo-terrain-difficulty-1.5"] = (ALIENGO, ["--terrain-difficulty", "1.5"],
+                                              "--terrain-difficulty: must be in [0, 1]")
+    cases["biped-variant-ours-no-hinf"] = (BIPED, ["--variant", "ours-no-hinf"],
+                                           "--variant: unknown variant 'ours-no-hinf'")
+    cases["biped-terrain"] = (BIPED, ["--terrain", "flat"], TYRO)  # the biped has no terrains
+    return cases
+
+
+def attack_cases() -> dict:
+    good = ["--policy", "{f}/good/policy.npz"]
+    cases = {f"attack-{flag}-{'_'.join(values)}": (ATTACK, good + [f"--{flag}", *values], words)
+             for flag, values, words in [
+                 ("eta", ["0"], "--eta: must be > 0"),
+                 ("eta", ["nan"], "--eta: must be a finite number"),
+                 ("max-force", ["-1"], "--max-force: must be > 0"),
+                 ("cost-gamma", ["1"], "--cost-gamma: must be in [0, 1)"),
+                 ("gae-lambda", ["-0.5"], "--gae-lambda: must be in [0, 1]"),
+                 ("hidden", ["0"], "--hidden: needs one or more layer widths >= 1"),
+                 ("num-envs", ["0"], "--num-envs: must be >= 1"),
+                 ("num-minibatches", ["7"], "--num-minibatches: 7 does not divide"),
+                 ("episode-length-s", ["inf"], "--episode-length-s: must be a finite number"),
+                 ("disturber", ["wind"], "--disturber: unknown disturber 'wind'"),
+                 ("critic-target", ["reward"], "--critic-target: unknown target 'reward'"),
+                 ("force-magnitude", ["30"], "--force-magnitude: only with --disturber"),
+                 ("command", ["nan", "0", "0"], "--command: must be finite numbers"),
+                 ("terrain", ["moon"], "--terrain: unknown terrain 'moon'"),
+                 ("run-name", [".."], "--run-name: must be one folder name under runs/"),
+                 ("resume", ["{w}/missing.npz"], "--resume: no checkpoint at"),
+                 ("iterations", ["many"], TYRO),
+             ]}
+    cases["attack-no-policy"] = (ATTACK, [], "--policy: required")
+    cases["attack-policy-missing"] = (ATTACK, ["--policy", "{w}/nope.npz"], "--policy:")
+    cases["attack-uniform-direction-no-magnitude"] = (
+        ATTACK, good + ["--disturber", "uniform-direction"], "--force-magnitude: required")
+    for name in ("nan_kernel", "meta_not_json", "no_layers", "pickled"):
+        words = bad_policies(policy_arrays())[name][1]
+        cases[f"attack-policy-{name}"] = (ATTACK, ["--policy", f"{{f}}/bad/{name}.npz"], words)
+    return cases
+
+
+REPRODUCE = "reproduce.py"
+
+
+def reproduce_cases() -> dict:
+    """reproduce.py checks every step's flags with the step's own program before the first
+    step (here with --dry-run, which would only print the plan)."""
+    dry = ["--budget", "tiny", "--dry-run", "--out-dir", "{w}/out"]
+    return {
+        "reproduce-terrain-moon": (REPRODUCE, dry + ["--terrains", "flat", "moon"],
+                                   "step 'evaluate none on moon': --terrain: unknown terrain"),
+        "reproduce-terrain-curriculum": (REPRODUCE, dry + ["--terrains", "curriculum"],
+                                         "--terrain: curriculum is the training map"),
+        "reproduce-terrains-twice": (REPRODUCE, dry + ["--terrains", "flat", "flat"],
+                                     "--terrains: give one or more different terrains"),
+        "reproduce-difficulty-nan": (REPRODUCE, dry + ["--difficulty", "nan"],
+                                     "--difficulty: must be in [0, 1]"),
+        "reproduce-seed-negative": (REPRODUCE, dry + ["--seed", "-1"], "--seed: must be in"),
+        "reproduce-budget": (REPRODUCE, ["--budget", "huge", "--dry-run"], "--budget: choose"),
+        "reproduce-out-dir-file": (REPRODUCE, ["--budget", "tiny", "--dry-run", "--out-dir",
+                                               "{f}/a_file.txt"], "a_file.txt is a file"),
+        "reproduce-seed-word": (REPRODUCE, dry + ["--seed", "one"], TYRO),
+    }
+
+
 def readable_ids(cases: dict) -> dict:
     """Case names usable as test ids and folder names: placeholders dropped, odd characters _."""
     return {re.sub(r"[^A-Za-z0-9_.-]+", "_", name.replace("{f}/", "")): case
             for name, case in cases.items()}
 
 
-CASES = readable_ids({**evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases()})
+CASES = readable_ids({**training_cases(), **attack_cases(), **reproduce_cases(),
+                      **evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases()})
 
 # The cases also run as processes of the scripts: two a program, two each of a number, a path,
 # a malformed file and a tyro parse error.
 SCRIPT_CASES = [
+    "aliengo-eta-nan",
+    "aliengo-num-envs-many",
+    "biped-run-name-..",
+    "attack-policy-nan_kernel",
     "evaluate-command-vx-nan",  # refused before evaluate.py's heavy imports
     "evaluate-policy-nan_kernel",  # after them
     "sim2sim-out-under-file",
@@ -408,14 +528,18 @@ SCRIPT_CASES = [
     "export-policy-nan_kernel",
     "deploy-steps-0",
     "deploy-unknown-flag",
+    "reproduce-terrain-moon",
 ]
 __doc__ = __doc__.format(count=len(CASES), scripts=len(SCRIPT_CASES))
 
 # program -> (module, its command-line entry: argv -> exit code)
-ENTRIES = {EVALUATE: ("evaluate", "cli"), SIM2SIM: ("sim2sim", "main"),
-           EXPORT: ("export_policy", "cli"), DEPLOY: ("deploy.numpy_policy", "cli")}
+ENTRIES = {ALIENGO: ("hinf_ppo_aliengo", "cli"), BIPED: ("hinf_ppo_a1_biped", "cli"),
+           ATTACK: ("attack_disturber", "cli"), EVALUATE: ("evaluate", "cli"),
+           SIM2SIM: ("sim2sim", "main"), EXPORT: ("export_policy", "cli"),
+           DEPLOY: ("deploy.numpy_policy", "cli"), REPRODUCE: ("reproduce", "cli")}
 # the first step of real work of the programs that have one (minutes of compiling, simulating)
-WORK = (("evaluate", "make_env"), ("sim2sim", "run"))
+WORK = (("hinf_ppo_aliengo", "make_training"), ("hinf_ppo_a1_biped", "make_training"),
+        ("attack_disturber", "make_env"), ("evaluate", "make_env"), ("sim2sim", "run"))
 # warnings Python does not print by default; any other would be a second stderr line
 SILENT_WARNINGS = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
 
@@ -524,8 +648,8 @@ def test_the_script_exits_2_with_one_line(script_results, name):
 
 def test_the_cases_cover_each_program_and_kind():
     programs = [program for program, _, _ in CASES.values()]
-    assert len(CASES) >= 50
-    assert all(programs.count(p) >= 9 for p in (EVALUATE, SIM2SIM, EXPORT, DEPLOY))
+    assert len(CASES) >= 100
+    assert all(programs.count(p) >= (7 if p == REPRODUCE else 9) for p in ENTRIES)
     assert sum(words is TYRO for _, _, words in CASES.values()) >= 10
     scripts = [CASES[name] for name in SCRIPT_CASES]  # a KeyError: a renamed case
     assert {program for program, _, _ in scripts} == set(ENTRIES)

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import types
 
 import jax
@@ -15,8 +16,12 @@ import numpy as np
 import pytest
 from brax.envs.base import State
 
+from envs import AliengoEnv
+
 import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
+import run_utils
+from tests import golden
 from tests.helpers import gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -96,6 +101,11 @@ class WalkEnv:
         x = state.pipeline_state
         return jnp.where(x > 0.5, 1, jnp.where(x < -0.5, -1, 0))
 
+    # the Aliengo env's reset pool and its pick by curriculum move, on this env's levels
+    CURRICULUM_MOVES = AliengoEnv.CURRICULUM_MOVES
+    reset_pool = AliengoEnv.reset_pool
+    restart_states = AliengoEnv.restart_states
+
 
 @pytest.mark.parametrize("script, curriculum",
                          [(hp, False), (hp, True), (hp_biped, False)],
@@ -112,8 +122,8 @@ def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, 
     batched = script.BatchedEnv(env, args.num_envs)
     networks = script.make_networks(args, env)
     optimiser = script.make_optimiser()(learning_rate=1e-3)
-    ts, _ = script.init_train_state(args, batched, networks, optimiser, optimiser,
-                                    script.make_mesh(args))
+    ts, _ = script.init_train_state(args, batched, networks, (optimiser, optimiser),
+                                    run_utils.make_mesh(args.num_devices, args.num_envs))
     start = ts.env_state  # its observation shows the clock: match the spread starts
     ts = ts.replace(env_state=jax.vmap(env.state_at)(
         start.pipeline_state, start.info["episode_step"], start.info["terrain_level"]))
@@ -122,10 +132,10 @@ def test_rollout_values_are_the_critics_of_each_state_and_its_successor(script, 
     _, tr, _ = jax.jit(lambda ts: script.rollout(args, batched, networks, ts))(ts)
 
     def critics(privileged_obs):
-        privileged_n = ts.privileged_stats.normalise(privileged_obs)
-        return (networks[1].apply(ts.params["critic"], privileged_n),
+        privileged_obs_norm = ts.privileged_stats.normalise(privileged_obs)
+        return (networks.critic.apply(ts.params["critic"], privileged_obs_norm),
                 script.worst_cost_to_go(args)
-                * networks[2].apply(ts.params["cost_critic"], privileged_n))
+                * networks.cost_critic.apply(ts.params["cost_critic"], privileged_obs_norm))
 
     done, fell = np.asarray(tr.done), np.asarray(tr.reward > 0) * np.asarray(tr.done)
     assert 0 < fell.sum() < done.sum()  # falls and time-outs both occur
@@ -197,11 +207,10 @@ def tiny_loss_inputs(hinf):
         action_size = 2
 
     networks = hp.make_networks(args, Env())
-    actor, critic, cost_critic, _ = networks
     k = jax.random.split(jax.random.PRNGKey(0), 8)
-    params = {"actor": actor.init(k[0], jnp.zeros((1, 6))),
-              "critic": critic.init(k[1], jnp.zeros((1, 5))),
-              "cost_critic": cost_critic.init(k[2], jnp.zeros((1, 5)))}
+    params = {"actor": networks.actor.init(k[0], jnp.zeros((1, 6))),
+              "critic": networks.critic.init(k[1], jnp.zeros((1, 5))),
+              "cost_critic": networks.cost_critic.init(k[2], jnp.zeros((1, 5)))}
     B = 16
     batch = {
         "obs": jax.random.normal(k[3], (B, 6)), "privileged_obs": jax.random.normal(k[4], (B, 5)),
@@ -230,7 +239,7 @@ def test_hinf_term_is_absent_with_no_hinf_loss():
 # one run below trains on the curriculum map.
 TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
             actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1, terrain="flat")
-TIMING_KEYS = {"steps_per_s", "iteration_s"}
+TIMING_KEYS = golden.TIMING_KEYS
 
 
 def tiny(name, iterations=2, **overrides):
@@ -275,14 +284,14 @@ def check_variant_run(name):
     log = read_log(name)
     assert [r["iteration"] for r in log] == [1, 2]
     disturber, hinf = hp.VARIANTS[VARIANT_FLAGS[name]["variant"]]
-    forces = [r["force_N"] for r in log]
+    forces = [r["hinf/force_N"] for r in log]
     if disturber == "curriculum":  # bound = 100 N x iteration / 2: 0 N, then up to 50 N
         assert forces[0] == 0.0 and 0.0 < forces[1] <= 50.0
     else:
         assert all(f > 1.0 for f in forces)
-    lambdas = [r["lam"] for r in log]
+    lambdas = [r["hinf/lambda"] for r in log]
     assert (lambdas[-1] != 1.0) == hinf  # lambda moves only with the H-infinity loss
-    levels = [r["terrain_level"] for r in log]  # the mean curriculum level, logged
+    levels = [r["charts/terrain_level"] for r in log]  # the mean curriculum level, logged
     if VARIANT_FLAGS[name].get("terrain") == "curriculum":
         assert all(0.0 <= level <= 9.0 for level in levels) and max(levels) > 0.0
     else:
@@ -295,13 +304,22 @@ def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdi
     at 2 and resumed to 3 logs exactly what an uninterrupted 3-iteration run logs."""
     hp.main(tiny("ours", **VARIANT_FLAGS["ours"]))
     checkpoint = check_variant_run("ours")
+    with open(os.path.join("runs", "ours", "args.json")) as f:
+        started_with = f.read()
+    # a setting the checkpoint's run cannot honour is refused, not silently ignored
+    with pytest.raises(hp.UserError, match="--num-envs 16 differs from the checkpoint's 8"):
+        hp.main(hp.Args(resume=checkpoint, iterations=3, num_envs=16))
     hp.main(hp.Args(resume=checkpoint, iterations=3))
+    with open(os.path.join("runs", "ours", "args.json")) as f:
+        assert f.read() == started_with  # the run's record of how it started is kept
     resumed = read_log("ours")
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
 
     hp.main(tiny("straight", iterations=3, variant="ours"))
     straight = read_log("straight")
     assert [comparable(r) for r in straight] == [comparable(r) for r in resumed]
+    # and as it did when recorded (tests/golden.py): refactors keep the numbers
+    golden.assert_matches("aliengo_ours_flat", straight)
     other_seed = tiny("other_seed", iterations=1, variant="ours", seed=2)
     hp.main(other_seed)
     assert comparable(read_log("other_seed")[0]) != comparable(straight[0])
@@ -357,6 +375,33 @@ def test_bad_input_is_one_clear_line(workdir):
         assert result.returncode == 2
         assert result.stderr.strip().startswith("error:") and len(result.stderr.strip().splitlines()) == 1
         assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_a_signal_during_the_compile_ends_the_run_at_once(workdir):
+    """Before the first iteration has finished nothing is trained, and a Python handler would
+    run only when XLA's compile returns (minutes at the paper's size): SIGTERM ends the process
+    within seconds, by the signal's default action, leaving no checkpoint."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    flags = ["--num-envs", "6", "--rollout-length", "4", "--num-minibatches", "2",
+             "--actor-hidden", "16", "--critic-hidden", "16", "--terrain", "flat",
+             "--run-name", "compile_stop"]
+    process = subprocess.Popen([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"), *flags],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               env={**env, "TF_CPP_MIN_LOG_LEVEL": "3"})
+    try:
+        for line in process.stdout:
+            if line.startswith("compiling"):
+                break
+        time.sleep(1.0)  # well inside the compile (about a minute)
+        sent = time.time()
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=60)
+        ended_after = time.time() - sent
+    finally:
+        process.kill()
+    assert process.returncode == -signal.SIGTERM
+    assert ended_after < 5.0, ended_after
+    assert not os.path.exists(os.path.join("runs", "compile_stop", "checkpoint.npz"))
 
 
 def test_sigterm_saves_a_checkpoint_before_exit(workdir):

@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 
 import hinf_ppo_a1_biped as hb
+from tests import golden
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
             actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1)
-TIMING_KEYS = {"steps_per_s", "iteration_s"}
+TIMING_KEYS = golden.TIMING_KEYS
 
 
 def tiny(name, iterations=2, **overrides):
@@ -93,15 +94,16 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
     log = read_log("split")
     assert [r["iteration"] for r in log] == [1, 2]
     for record in log:
-        assert 0.0 <= record["stood_up"] <= 1.0
-        assert 0.0 <= record["r_ori"] <= 1.0
-        assert record["r_ori"] == pytest.approx(
+        assert 0.0 <= record["charts/stood_up"] <= 1.0
+        assert 0.0 <= record["charts/r_ori"] <= 1.0
+        assert record["charts/r_ori"] == pytest.approx(
             record["reward_terms/orientation"] / 0.02, rel=1e-5)
-        assert 0.0 < record["force_N"] <= 50.0  # the learned disturber, clipped at 50 N
-        for key in ("fall_fraction", "episode_stood_up", "episode_length_s", "task_reward",
-                    "cost", "eta", "lam", "l_hinf", "reward_terms/front_feet_contact"):
+        assert 0.0 < record["hinf/force_N"] <= 50.0  # the learned disturber, clipped at 50 N
+        for key in ("charts/fall_fraction", "charts/episode_stood_up", "charts/episode_length_s",
+                    "charts/task_reward", "charts/cost", "hinf/eta", "hinf/lambda",
+                    "hinf/l_hinf", "reward_terms/front_feet_contact"):
             assert key in record
-    assert log[-1]["lam"] != 1.0  # lambda moves with the H-infinity loss
+    assert log[-1]["hinf/lambda"] != 1.0  # lambda moves with the H-infinity loss
 
     hb.main(hb.Args(resume=checkpoint, iterations=3))
     assert "resumed from" in capsys.readouterr().out
@@ -109,15 +111,17 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
     assert [comparable(r) for r in resumed] == [comparable(r) for r in read_log("straight")]
     assert comparable(resumed[-1]) == comparable({"iteration": 3, **straight})
+    # and as it did when recorded (tests/golden.py): refactors keep the numbers
+    golden.assert_matches("biped_ours", read_log("straight"))
 
 
 def test_baseline_is_a_uniform_random_disturber_without_hinf(workdir):
     hb.main(tiny("baseline", variant="baseline"))
     log = read_log("baseline")
     # magnitudes uniform in [0, 50] N from the first iteration: mean 25 N (32 samples each)
-    assert all(15.0 < r["force_N"] < 35.0 for r in log)
-    assert all(r["lam"] == 1.0 for r in log)  # no H-infinity loss: lambda stays
-    assert log[-1]["eta"] != 1.0  # eta still follows sum(C) / sum(||d||)
+    assert all(15.0 < r["hinf/force_N"] < 35.0 for r in log)
+    assert all(r["hinf/lambda"] == 1.0 for r in log)  # no H-infinity loss: lambda stays
+    assert log[-1]["hinf/eta"] != 1.0  # eta still follows sum(C) / sum(||d||)
     with np.load(os.path.join("runs", "baseline", "checkpoint.npz"), allow_pickle=False) as data:
         args = json.loads(str(data["__args__"]))
     assert (args["disturber"], args["hinf_loss"], args["max_force"]) == ("uniform", False, 50.0)

@@ -5,6 +5,7 @@ suite's two processes)."""
 import pytest
 
 import hinf_ppo_aliengo as hp
+from tests import golden
 from tests.test_hinf_ppo import VARIANT_FLAGS, check_variant_run, tiny, workdir  # noqa: F401
 
 
@@ -12,3 +13,5 @@ from tests.test_hinf_ppo import VARIANT_FLAGS, check_variant_run, tiny, workdir 
 def test_each_variant_trains_and_checkpoints(workdir, name):  # noqa: F811
     hp.main(tiny(name, **VARIANT_FLAGS[name]))
     check_variant_run(name)
+    if name == "ours-on-the-map":  # as when recorded (tests/golden.py): refactors keep the numbers
+        golden.assert_matches("aliengo_ours_map", golden.read_log(name))

@@ -22,8 +22,8 @@ def test_ppo_without_disturber_learns_to_track_on_flat_ground(tmp_path, monkeypa
                     run_name="learning"))
     with open(os.path.join("runs", "learning", "metrics.jsonl")) as f:
         log = [json.loads(line) for line in f]
-    task = np.array([r["task_reward"] for r in log])
-    length = np.array([r["episode_length_s"] or np.nan for r in log])
+    task = np.array([r["charts/task_reward"] for r in log])
+    length = np.array([r["charts/episode_length_s"] or np.nan for r in log])
     first, last = task[:25].mean(), task[-25:].mean()  # the first iterations: a random policy
     assert last > first + 0.1, (first, last)
     assert np.nanmean(length[-25:]) > 2.0 * np.nanmean(length[:25])

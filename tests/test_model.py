@@ -1,4 +1,4 @@
-"""The Aliengo model against shared/robots/aliengo.md."""
+"""The Aliengo model against docs/robots.md, "Aliengo"."""
 
 import jax
 import mujoco

@@ -14,6 +14,7 @@ import sys
 import pytest
 
 import hinf_ppo_aliengo as hp
+import run_utils
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,16 +26,16 @@ import jax, numpy as np
 jax.config.update("jax_compilation_cache_dir", sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 import hinf_ppo_aliengo as hp
+import run_utils
 
 def build(num_devices):
     args = hp.validate(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
                                actor_hidden=(32, 32), critic_hidden=(32, 32), terrain="flat",
                                num_devices=num_devices, run_name="multi_device"))
-    env, batched_env, networks, optimiser, disturber_optimiser = hp.make_training(args)
-    ts, sharding = hp.init_train_state(args, batched_env, networks, optimiser,
-                                       disturber_optimiser, hp.make_mesh(args))
-    step = hp.make_train_step(args, batched_env, networks, optimiser, disturber_optimiser,
-                              sharding)
+    env, batched_env, networks, optimisers = hp.make_training(args)
+    mesh = run_utils.make_mesh(args.num_devices, args.num_envs)
+    ts, sharding = hp.init_train_state(args, batched_env, networks, optimisers, mesh)
+    step = hp.make_train_step(args, batched_env, networks, optimisers, sharding)
     return args, ts, sharding, step
 
 def floats(metrics):
@@ -56,7 +57,7 @@ for i in range(2):
     ts2, metrics = step2(ts2)
     out["two"].append(floats(metrics))
     if i == 0:
-        hp.save_checkpoint("two_devices.npz", ts2, args)
+        run_utils.save_checkpoint("two_devices.npz", ts2, args)
 out["replicas_identical"] = all(
     all(np.array_equal(np.asarray(leaf.addressable_shards[0].data), np.asarray(s.data))
         for s in leaf.addressable_shards)
@@ -65,20 +66,21 @@ out["max_param_difference"] = max(
     float(np.max(np.abs(a - b)))
     for a, b in zip(jax.tree.leaves(one_params), jax.tree.leaves(jax.device_get(ts2.params))))
 
-resumed = hp.to_devices(hp.load_checkpoint("two_devices.npz", ts), sharding1)
+resumed = run_utils.to_devices(run_utils.load_checkpoint("two_devices.npz", ts), sharding1)
 resumed, metrics = step1(resumed)
 out["resumed_on_one"] = floats(metrics)
 
 try:
-    hp.make_mesh(hp.validate(hp.Args(num_envs=7, num_devices=2, run_name="x")))
-except hp.UserError as error:
+    run_utils.make_mesh(2, 7)
+except run_utils.UserError as error:
     out["odd_envs_error"] = str(error)
 print("RESULT " + json.dumps(out))
 """
 
-COMPARED = ("value_loss", "cost_value_loss", "ppo_objective", "l_hinf_surrogate", "kl",
-            "entropy", "disturber_objective", "l_hinf", "eta", "lam", "reward", "cost",
-            "force_N", "learning_rate")
+COMPARED = ("losses/value_loss", "losses/cost_value_loss", "losses/ppo_objective",
+            "hinf/l_hinf_surrogate", "losses/kl", "losses/entropy", "losses/disturber_objective",
+            "hinf/l_hinf", "hinf/eta", "hinf/lambda", "charts/reward", "charts/cost",
+            "hinf/force_N", "charts/learning_rate")
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +107,7 @@ def test_two_devices_train_as_one(two_device_run):
     for one, two in zip(run["one"], run["two"]):
         assert_same_metrics(one, two)
     # the second iteration moved the parameters: the match is not of two untouched states
-    assert run["one"][0]["value_loss"] != run["one"][1]["value_loss"]
+    assert run["one"][0]["losses/value_loss"] != run["one"][1]["losses/value_loss"]
     assert run["max_param_difference"] < 1e-5
 
 
@@ -122,13 +124,12 @@ def test_envs_must_split_evenly(two_device_run):
 
 
 def test_device_and_process_flags_are_checked():
-    one_device = hp.validate(hp.Args(num_devices=64, run_name="x"))
     with pytest.raises(hp.UserError, match="--num-devices: 64 requested"):
-        hp.make_mesh(one_device)
+        run_utils.make_mesh(64, 4096)
     with pytest.raises(hp.UserError, match="--num-devices"):
         hp.validate(hp.Args(num_devices=-1, run_name="x"))
     with pytest.raises(hp.UserError, match="--num-processes"):
-        hp.connect_processes(hp.Args(coordinator_address="localhost:12345", run_name="x"))
+        run_utils.connect_processes("localhost:12345", None, None)
     with pytest.raises(hp.UserError, match="does not divide --rollout-length"):
         hp.validate(hp.Args(rollout_length=10, num_minibatches=4, run_name="x"))
 

@@ -85,6 +85,10 @@ def late_mean(log: list[dict], key: str, late: int) -> float:
     return float(np.mean([r[key] for r in log[-late:]]))
 
 
+# attack_disturber.py's metric names (README, "Attacking a policy")
+FORCE, COST, ETA, FALLS = "hinf/force_N", "charts/cost", "hinf/eta", "charts/falls_per_s"
+
+
 def main(args: Args) -> int:
     if not args.policy:
         print("error: --policy: give one or more NAME=PATH", file=sys.stderr)
@@ -99,19 +103,19 @@ def main(args: Args) -> int:
         for seed in args.seeds:
             attack = run(args, f"{args.prefix}_{name}_attack_s{seed}",
                          ["--policy", path, "--seed", str(seed)])
-            force = late_mean(attack, "force_N", args.late)
+            force = late_mean(attack, FORCE, args.late)
             reference = run(args, f"{args.prefix}_{name}_reference_s{seed}",
                             ["--policy", path, "--seed", str(seed), "--disturber",
                              "uniform-direction", "--force-magnitude", f"{force:.1f}"])
             rows.append({
                 "policy": name, "seed": seed,
-                "force_first_N": float(np.mean([r["force_N"] for r in attack[:args.late]])),
-                "force_late_N": force, "eta_late": late_mean(attack, "eta", args.late),
-                "cost_attack": late_mean(attack, "cost", args.late),
-                "cost_reference": float(np.mean([r["cost"] for r in reference])),
-                "falls_per_s_attack": late_mean(attack, "falls_per_s", args.late),
-                "falls_per_s_reference": float(np.mean([r["falls_per_s"] for r in reference])),
-                "force_curve_N": [r["force_N"] for r in attack],
+                "force_first_N": float(np.mean([r[FORCE] for r in attack[:args.late]])),
+                "force_late_N": force, "eta_late": late_mean(attack, ETA, args.late),
+                "cost_attack": late_mean(attack, COST, args.late),
+                "cost_reference": float(np.mean([r[COST] for r in reference])),
+                "falls_per_s_attack": late_mean(attack, FALLS, args.late),
+                "falls_per_s_reference": float(np.mean([r[FALLS] for r in reference])),
+                "force_curve_N": [r[FORCE] for r in attack],
             })
     os.makedirs(args.out, exist_ok=True)
     lines = [f"Attack study: {args.iterations} iterations of {args.num_envs} envs x "

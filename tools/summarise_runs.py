@@ -2,7 +2,10 @@
 runs/NAME/metrics.jsonl: the mean of each metric over each block (missing values skipped).
 
     python tools/summarise_runs.py runs/ours_s1 runs/baseline_s1 --block 50 \\
-        --keys task_reward episode_length_s fall_fraction force_N eta lam --plot curves.png
+        --keys charts/task_reward charts/episode_length_s hinf/force_N --plot curves.png
+
+Logs written before the metrics were grouped (charts/, losses/, hinf/; README, "Training") name
+them without their group ("task_reward", "lam"); a key is looked up under both names.
 """
 
 from __future__ import annotations
@@ -21,8 +24,8 @@ import tyro
 class Args:
     runs: tyro.conf.Positional[tuple[str, ...]]
     """run folders (each with a metrics.jsonl)"""
-    keys: tuple[str, ...] = ("task_reward", "episode_length_s", "fall_fraction", "force_N",
-                             "eta", "lam")
+    keys: tuple[str, ...] = ("charts/task_reward", "charts/episode_length_s",
+                             "charts/fall_fraction", "hinf/force_N", "hinf/eta", "hinf/lambda")
     """metrics to show, one column each"""
     block: int = 50
     """iterations per row"""
@@ -30,6 +33,16 @@ class Args:
     """also draw each metric against iterations, one panel per key, to this PNG"""
     smooth: int = 10
     """--plot: moving average over this many iterations"""
+
+
+def old_name(key: str) -> str:
+    """A grouped metric's name in logs from before the grouping: hinf/lambda -> lam."""
+    name = key.split("/", 1)[-1] if key.split("/", 1)[0] in ("charts", "losses", "hinf") else key
+    return {"lambda": "lam"}.get(name, name)
+
+
+def value_of(record: dict, key: str):
+    return record.get(key, record.get(old_name(key)))
 
 
 def read_log(run: str) -> list[dict]:
@@ -46,7 +59,7 @@ def block_means(log: list[dict], keys, block: int) -> list[tuple[str, list]]:
         chunk = log[start:start + block]
         values = []
         for key in keys:
-            found = [r[key] for r in chunk if r.get(key) is not None]
+            found = [value_of(r, key) for r in chunk if value_of(r, key) is not None]
             values.append(float(np.mean(found)) if found else None)
         rows.append((f"{chunk[0]['iteration']}-{chunk[-1]['iteration']}", values))
     return rows
@@ -75,7 +88,8 @@ def plot(args: Args) -> None:
     for index, run in enumerate(args.runs):  # one colour per run in every panel
         log = read_log(run)
         for ax, key in zip(axes.flat, args.keys):
-            points = [(r["iteration"], r[key]) for r in log if r.get(key) is not None]
+            points = [(r["iteration"], value_of(r, key)) for r in log
+                      if value_of(r, key) is not None]
             if not points:
                 continue
             x, y = map(np.asarray, zip(*points))

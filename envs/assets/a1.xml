@@ -1,6 +1,6 @@
 <!--
   Unitree A1, written for this repo from the published figures collected in
-  shared/robots/a1.md (Unitree's robot description and MuJoCo Menagerie's model, as facts).
+  docs/robots.md, "A1" (Unitree's robot description and MuJoCo Menagerie's model, as facts).
   Primitive geoms only.
 
   Collisions: only the four foot spheres collide (with the floor, contype 0 / conaffinity 1

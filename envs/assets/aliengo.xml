@@ -1,6 +1,6 @@
 <!--
   Unitree Aliengo, written for this repo from the published figures collected in
-  shared/robots/aliengo.md (Unitree's robot description, BSD-3). Primitive geoms only.
+  docs/robots.md, "Aliengo" (Unitree's robot description, BSD-3). Primitive geoms only.
 
   Collisions: only the four foot spheres collide (with the floor, contype 0 / conaffinity 1
   here against the floor's contype 1 / conaffinity 0). Trunk, hip, thigh and calf geoms are
