@@ -415,11 +415,11 @@ def worst_cost_to_go(args: Args, env) -> float:
     return env.R_task_max / (1.0 - args.cost_gamma)
 
 
-def disturbance_force(args, disturber_net, disturber_params, privileged_obs_norm, rng):
+def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, rng):
     """The force for the coming step. Returns (force (N, 3) N, the disturber's sample, its log
     prob); the last two are zeros for the random references."""
     if args.disturber == "learned":
-        mean, log_std = disturber_net.apply(disturber_params, privileged_obs_norm)
+        mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         log_prob = gaussian_log_prob(sample, mean, log_std)
         force = disturbance.clip_force_norm(sample, 1.0) * args.max_force
@@ -432,27 +432,30 @@ def disturbance_force(args, disturber_net, disturber_params, privileged_obs_norm
     return force, jnp.zeros((num_envs, 3)), jnp.zeros(num_envs)
 
 
-def rollout(args, batched_env, policy, policy_params, networks, ts: AttackState):
-    """Runs the frozen policy against d_old for rollout_length steps. Returns (new ts,
+def rollout(args, batched_env, policy, policy_params, networks, attack_state: AttackState):
+    """Runs the frozen policy against d_old for rollout_length steps. Returns (new attack_state,
     transitions (T, N), per-step statistics for logging)."""
-    disturber_net, critic = networks
-    rng, reset_rng = jax.random.split(ts.rng)
-    pool = batched_env.env.reset_pool(ts.env_state, reset_rng)  # swapped in at episode ends
+    rng, reset_rng = jax.random.split(attack_state.rng)
+    # swapped in where an episode ends
+    pool = batched_env.env.reset_pool(attack_state.env_state, reset_rng)
     value_after_fall = worst_cost_to_go(args, batched_env.env)
 
     def value_of(privileged_obs):
         if args.disturber != "learned":  # the random references learn nothing
             return jnp.zeros(privileged_obs.shape[0])
-        privileged_obs_norm = ts.privileged_stats.normalise(privileged_obs)
-        return value_after_fall * critic.apply(ts.critic_params, privileged_obs_norm)
+        privileged_obs_norm = attack_state.privileged_stats.normalise(privileged_obs)
+        return value_after_fall * networks.critic.apply(attack_state.critic_params,
+                                                     privileged_obs_norm)
 
     def step(carry, _):
         env_state, episode_return, episode_length, rng = carry
         rng, k_force = jax.random.split(rng)
         action = policy_action(policy, policy_params, env_state.obs["state"])
-        privileged_obs_norm = ts.privileged_stats.normalise(env_state.obs["privileged_state"])
+        privileged_obs_norm = attack_state.privileged_stats.normalise(
+            env_state.obs["privileged_state"])
         force, d_sample, d_log_prob = disturbance_force(
-            args, disturber_net, ts.disturber_params, privileged_obs_norm, k_force)
+            args, networks.disturber, attack_state.disturber_params, privileged_obs_norm,
+            k_force)
 
         next_state, stepped = batched_env.step(env_state, action, force, pool)
         # a fall is an absorbing state of maximum cost; a time-out bootstraps the final state
@@ -480,12 +483,12 @@ def rollout(args, batched_env, policy, policy_params, networks, ts: AttackState)
         episode_length = episode_length * (1.0 - stepped.done)
         return (next_state, episode_return, episode_length, rng), (transition, stats)
 
-    carry = (ts.env_state, ts.episode_return, ts.episode_length, rng)
+    carry = (attack_state.env_state, attack_state.episode_return, attack_state.episode_length, rng)
     (env_state, episode_return, episode_length, rng), (transitions, stats) = jax.lax.scan(
         step, carry, None, length=args.rollout_length)
-    ts = ts.replace(env_state=env_state, episode_return=episode_return,
-                    episode_length=episode_length, rng=rng)
-    return ts, transitions, stats
+    attack_state = attack_state.replace(env_state=env_state, episode_return=episode_return,
+                                        episode_length=episode_length, rng=rng)
+    return attack_state, transitions, stats
 
 
 # ---------------------------------------------------------------------------------------------
@@ -509,7 +512,7 @@ def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     return advantages, advantages + values
 
 
-def disturber_advantage(tr: Transition, eta, args: Args):
+def disturber_advantage(transitions: Transition, eta, args: Args):
     """(The disturber's advantage; its value function's targets), (T, N) each.
 
     Eq. 8: the disturber maximises E[sum_t gamma_2^t (C_t - eta ||d_t||)], so its advantage is
@@ -519,11 +522,12 @@ def disturber_advantage(tr: Transition, eta, args: Args):
     policy"). The value function learns the discounted sum of C (--critic-target cost, V_cost as
     in the training scripts) or of C - eta ||d|| (disturber-reward).
     """
-    advantage, returns = gae(tr.cost - eta * tr.force_norm, tr.value, tr.next_value, tr.done,
-                             args.cost_gamma, args.gae_lambda)
+    advantage, returns = gae(transitions.cost - eta * transitions.force_norm, transitions.value,
+                             transitions.next_value, transitions.done, args.cost_gamma,
+                             args.gae_lambda)
     if args.critic_target == "cost":
-        _, returns = gae(tr.cost, tr.value, tr.next_value, tr.done, args.cost_gamma,
-                         args.gae_lambda)
+        _, returns = gae(transitions.cost, transitions.value, transitions.next_value,
+                         transitions.done, args.cost_gamma, args.gae_lambda)
     return advantage, returns
 
 
@@ -533,9 +537,9 @@ def clipped_surrogate(ratio, advantage, clip_coef):
                                 jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
 
 
-def disturber_loss(disturber_params, batch, disturber_net, privileged_obs_norm, args):
+def disturber_loss(disturber_params, batch, disturber, privileged_obs_norm, args):
     """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form)."""
-    mean, log_std = disturber_net.apply(disturber_params, privileged_obs_norm)
+    mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
     log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
     objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
@@ -566,36 +570,37 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
 
 
-def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
+def update(args, networks, optimisers, scale, attack_state: AttackState, transitions: Transition):
     """PPO on the disturber and its value function, then eta; the random references learn
     nothing. scale: worst_cost_to_go, the value function's unit. Returns (state, the losses'
     means, whether the eta update was skipped)."""
-    disturber_net, critic = networks
     disturber_optimiser, critic_optimiser = optimisers
     metrics = {}
-    d_params, d_opt_state = ts.disturber_params, ts.disturber_opt_state
-    v_params, v_opt_state = ts.critic_params, ts.critic_opt_state
-    rng, epoch_rng = jax.random.split(ts.rng)
+    d_params, d_opt_state = attack_state.disturber_params, attack_state.disturber_opt_state
+    v_params, v_opt_state = attack_state.critic_params, attack_state.critic_opt_state
+    rng, epoch_rng = jax.random.split(attack_state.rng)
     if args.disturber == "learned":
-        advantage, returns = disturber_advantage(tr, ts.eta, args)
+        advantage, returns = disturber_advantage(transitions, attack_state.eta, args)
         advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)  # as PPO's
-        batch = {"privileged_obs": tr.privileged_obs, "disturber_sample": tr.disturber_sample,
-                 "disturber_log_prob": tr.disturber_log_prob, "disturber_advantage": advantage,
-                 "value": tr.value, "return": returns}
+        batch = {"privileged_obs": transitions.privileged_obs,
+                 "disturber_sample": transitions.disturber_sample,
+                 "disturber_log_prob": transitions.disturber_log_prob,
+                 "disturber_advantage": advantage, "value": transitions.value, "return": returns}
         batch_size = args.num_envs * args.rollout_length
         batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
         minibatch_size = batch_size // args.num_minibatches
 
         def minibatch_step(carry, minibatch):
             d_params, d_opt_state, v_params, v_opt_state = carry
-            privileged_obs_norm = ts.privileged_stats.normalise(minibatch["privileged_obs"])
+            privileged_obs_norm = attack_state.privileged_stats.normalise(
+                minibatch["privileged_obs"])
             d_grads, metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, disturber_net, privileged_obs_norm, args)
+                d_params, minibatch, networks.disturber, privileged_obs_norm, args)
             d_grads, metrics["grad_norm_disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
             updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
             d_params = optax.apply_updates(d_params, updates)
             metrics["value_loss"], v_grads = jax.value_and_grad(critic_loss)(
-                v_params, minibatch, critic, privileged_obs_norm, args, scale)
+                v_params, minibatch, networks.critic, privileged_obs_norm, args, scale)
             v_grads, metrics["grad_norm_critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
             updates, v_opt_state = critic_optimiser.update(v_grads, v_opt_state, v_params)
             v_params = optax.apply_updates(v_params, updates)
@@ -615,14 +620,16 @@ def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
 
     # --- Algorithm 1: the eta average (held with --fixed-eta; meaningless for the references)
     if args.disturber == "learned" and not args.fixed_eta:
-        eta, skipped = eta_update(ts.eta, jnp.sum(tr.cost), jnp.sum(tr.force_norm),
-                                  tr.cost.size, args.eta_min_force_norm)
+        eta, skipped = eta_update(attack_state.eta, jnp.sum(transitions.cost),
+                                  jnp.sum(transitions.force_norm), transitions.cost.size,
+                                  args.eta_min_force_norm)
     else:
-        eta, skipped = ts.eta, jnp.array(True)
-    ts = ts.replace(disturber_params=d_params, disturber_opt_state=d_opt_state,
-                    critic_params=v_params, critic_opt_state=v_opt_state, eta=eta, rng=rng,
-                    privileged_stats=ts.privileged_stats.update(tr.privileged_obs))
-    return ts, metrics, skipped
+        eta, skipped = attack_state.eta, jnp.array(True)
+    attack_state = attack_state.replace(
+        disturber_params=d_params, disturber_opt_state=d_opt_state, critic_params=v_params,
+        critic_opt_state=v_opt_state, eta=eta, rng=rng,
+        privileged_stats=attack_state.privileged_stats.update(transitions.privileged_obs))
+    return attack_state, metrics, skipped
 
 
 # ---------------------------------------------------------------------------------------------
@@ -630,9 +637,15 @@ def update(args, networks, optimisers, scale, ts: AttackState, tr: Transition):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_networks(args: Args):
-    """(disturber, its value function), both of --hidden."""
-    return GaussianPolicy(args.hidden, 3, args.disturber_init_std), ValueFunction(args.hidden)
+class Networks(NamedTuple):
+    disturber: GaussianPolicy  # d(s), a force in units of max force
+    critic: ValueFunction  # its value function, in units of worst_cost_to_go
+
+
+def make_networks(args: Args) -> Networks:
+    """The disturber and its value function, both of --hidden."""
+    return Networks(disturber=GaussianPolicy(args.hidden, 3, args.disturber_init_std),
+                    critic=ValueFunction(args.hidden))
 
 
 def make_optimisers(args: Args):
@@ -655,18 +668,20 @@ def push_and_noise(disturber_sample, log_std, max_force):
 def make_attack_step(args, batched_env, policy, networks, optimisers):
     scale = worst_cost_to_go(args, batched_env.env)
 
-    def attack_step(ts: AttackState, policy_params: dict):
-        ts, transitions, stats = rollout(args, batched_env, policy, policy_params, networks, ts)
-        eta_used = ts.eta  # the eta of this iteration's advantage
-        rollout_log_std = ts.disturber_params["params"]["log_std"]  # d_old's
-        ts, losses, eta_skipped = update(args, networks, optimisers, scale, ts, transitions)
+    def attack_step(attack_state: AttackState, policy_params: dict):
+        attack_state, transitions, stats = rollout(args, batched_env, policy, policy_params,
+                                                   networks, attack_state)
+        eta_used = attack_state.eta  # the eta of this iteration's advantage
+        rollout_log_std = attack_state.disturber_params["params"]["log_std"]  # d_old's
+        attack_state, losses, eta_skipped = update(args, networks, optimisers, scale,
+                                                   attack_state, transitions)
         done = stats["done"]
         episodes = jnp.sum(done)
 
         def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
             return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
-        log_std = ts.disturber_params["params"]["log_std"]
+        log_std = attack_state.disturber_params["params"]["log_std"]
         charts = {
             "cost": jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
             "episodes": episodes,
@@ -681,9 +696,9 @@ def make_attack_step(args, batched_env, policy, networks, optimisers):
             charts["stood_up"] = jnp.mean(stats["stood_up"])
         if batched_env.curriculum:
             charts["terrain_level"] = jnp.mean(
-                ts.env_state.info["terrain_level"].astype(jnp.float32))
+                attack_state.env_state.info["terrain_level"].astype(jnp.float32))
         hinf = {
-            "eta": ts.eta,
+            "eta": attack_state.eta,
             "force_N": jnp.mean(transitions.force_norm) * args.max_force,
             "cost_per_force": jnp.sum(transitions.cost) / jnp.maximum(
                 jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
@@ -695,23 +710,22 @@ def make_attack_step(args, batched_env, policy, networks, optimisers):
             hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
                 transitions.disturber_sample, rollout_log_std, args.max_force)
         metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf})
-        finite = jnp.isfinite(ts.eta)
-        for leaf in jax.tree.leaves((ts.disturber_params, ts.critic_params)):
+        finite = jnp.isfinite(attack_state.eta)
+        for leaf in jax.tree.leaves((attack_state.disturber_params, attack_state.critic_params)):
             finite &= jnp.all(jnp.isfinite(leaf))
         metrics["finite"] = finite
-        return ts.replace(iteration=ts.iteration + 1), metrics
+        return attack_state.replace(iteration=attack_state.iteration + 1), metrics
 
     return jax.jit(attack_step, donate_argnums=0)
 
 
 def init_attack_state(args, batched_env, networks, optimisers) -> AttackState:
-    disturber_net, critic = networks
     disturber_optimiser, critic_optimiser = optimisers
     privileged_size = batched_env.env.observation_size["privileged_state"][0]
     rng = jax.random.PRNGKey(args.seed)
     rng, k_env, k_dist, k_critic, k_clock = jax.random.split(rng, 5)
-    disturber_params = disturber_net.init(k_dist, jnp.zeros((1, privileged_size)))
-    critic_params = critic.init(k_critic, jnp.zeros((1, privileged_size)))
+    disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
+    critic_params = networks.critic.init(k_critic, jnp.zeros((1, privileged_size)))
     # each env's first episode at a random point of its clock, as legged_gym starts
     env_state = legged.spread_episode_starts(jax.jit(batched_env.reset)(k_env), k_clock,
                                              batched_env.env.episode_steps)
@@ -781,16 +795,17 @@ class Logger:
             self.wandb.finish()
 
 
-def save_attacker_file(path: str, ts: AttackState, args: Args, robot: str):
+def save_attacker_file(path: str, attack_state: AttackState, args: Args, robot: str):
     """attacker.npz for evaluate.py: the disturber and the normaliser it acts with."""
     meta = {"script": os.path.basename(__file__), "robot": robot, "max_force": args.max_force,
-            "policy": args.policy, "eta": float(ts.eta), "iteration": int(ts.iteration),
+            "policy": args.policy, "eta": float(attack_state.eta),
+            "iteration": int(attack_state.iteration),
             "hidden": list(args.hidden), "activation": "elu", "output": "force / max_force, "
             "norm clipped to 1, world frame", "terrain": args.terrain,
             "command": None if args.command is None else list(args.command),
             "fixed_eta": args.fixed_eta, "disturber": args.disturber}
-    save_attacker(path, ts.disturber_params, ts.privileged_stats.mean, ts.privileged_stats.var,
-                  meta)
+    stats = attack_state.privileged_stats
+    save_attacker(path, attack_state.disturber_params, stats.mean, stats.var, meta)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -817,37 +832,38 @@ def main(args: Args) -> dict:
 
     batched_env = BatchedEnv(env, args.num_envs)
     networks, optimisers = make_networks(args), make_optimisers(args)
-    ts = init_attack_state(args, batched_env, networks, optimisers)
+    attack_state = init_attack_state(args, batched_env, networks, optimisers)
     if args.resume:
-        ts = jax.tree.map(jnp.asarray, run_utils.load_checkpoint(args.resume, ts))
-        print(f"resumed from {args.resume} at iteration {int(ts.iteration)}", flush=True)
+        attack_state = jax.tree.map(jnp.asarray,
+                                    run_utils.load_checkpoint(args.resume, attack_state))
+        print(f"resumed from {args.resume} at iteration {int(attack_state.iteration)}", flush=True)
     attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
     frozen = policy_arrays(policy)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
     attacker_path = os.path.join(run_dir, "attacker.npz")
 
-    def save(ts):
-        run_utils.save_checkpoint(checkpoint_path, ts, args)
-        save_attacker_file(attacker_path, ts, args, robot)
+    def save(attack_state):
+        run_utils.save_checkpoint(checkpoint_path, attack_state, args)
+        save_attacker_file(attacker_path, attack_state, args, robot)
 
     print(f"run {args.run_name}: attacking {args.policy} ({robot}), disturber={args.disturber} "
           f"max_force={args.max_force:g} N eta={args.eta:g}{' (fixed)' if args.fixed_eta else ''} "
           f"command={args.command} terrain={args.terrain if robot == 'aliengo' else 'flat'} "
           f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
-    print(f"compiling the attack step and running iteration {int(ts.iteration) + 1} (about a "
-          "minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is done",
+    print(f"compiling the attack step and running iteration {int(attack_state.iteration) + 1} "
+          "(about a minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is done",
           flush=True)
     logger = Logger(args, run_dir)
     try:
-        ts, metrics, stopped = run_utils.train_loop(
-            lambda ts: attack_step(ts, frozen), ts, iterations=args.iterations,
+        attack_state, metrics, stopped = run_utils.train_loop(
+            lambda state: attack_step(state, frozen), attack_state, iterations=args.iterations,
             steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
             save_every=args.save_every, checkpoint_path=checkpoint_path)
     finally:
         logger.close()
     if not stopped:
-        print(f"done: {int(ts.iteration)} iterations; checkpoint {checkpoint_path}, "
+        print(f"done: {int(attack_state.iteration)} iterations; checkpoint {checkpoint_path}, "
               f"attacker {attacker_path}", flush=True)
     if metrics:
         print(f"last iteration: cost {metrics['charts/cost']:.3f}, mean force "

@@ -560,9 +560,9 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
     taught the disturber to stop pushing; "one-step decision problem" (Section 4.1) describes d
     as a map from state to force, not its horizon.
     """
-    tr = transitions
-    advantage, _ = gae(tr.cost - eta * tr.force_norm, tr.cost_value, tr.next_cost_value,
-                       tr.done, args.cost_gamma, args.gae_lambda)
+    advantage, _ = gae(transitions.cost - eta * transitions.force_norm, transitions.cost_value,
+                       transitions.next_cost_value, transitions.done, args.cost_gamma,
+                       args.gae_lambda)
     return advantage
 
 
@@ -570,21 +570,23 @@ def training_batch(args: Args, transitions: Transition, eta):
     """Algorithm 1's "compute advantage estimation", for the reward (A, V's targets), the cost
     (V_cost's targets), the H-infinity term h_t and the disturber's return. Returns (the
     update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda)."""
-    tr = transitions
-    advantages, returns = gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
-                              args.gae_lambda)
+    advantages, returns = gae(transitions.reward, transitions.value, transitions.next_value,
+                              transitions.done, args.gamma, args.gae_lambda)
     batch = {
-        "obs": tr.obs, "privileged_obs": tr.privileged_obs, "action": tr.action,
-        "log_prob": tr.log_prob, "action_mean": tr.action_mean, "value": tr.value,
+        "obs": transitions.obs, "privileged_obs": transitions.privileged_obs,
+        "action": transitions.action, "log_prob": transitions.log_prob,
+        "action_mean": transitions.action_mean, "value": transitions.value,
         "return": returns, "advantage": normalise(advantages),
     }
     if uses_cost_critic(args):
-        _, cost_returns = gae(tr.cost, tr.cost_value, tr.next_cost_value, tr.done,
-                              args.cost_gamma, args.gae_lambda)
-        batch.update(cost_value=tr.cost_value, cost_return=cost_returns)
-    h = jnp.zeros_like(tr.cost)
+        _, cost_returns = gae(transitions.cost, transitions.cost_value,
+                              transitions.next_cost_value, transitions.done, args.cost_gamma,
+                              args.gae_lambda)
+        batch.update(cost_value=transitions.cost_value, cost_return=cost_returns)
+    h = jnp.zeros_like(transitions.cost)
     if args.hinf_loss:
-        h = hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+        h = hinf_term(eta, transitions.force_norm, transitions.cost, transitions.cost_value,
+                      transitions.next_cost_value)
         # The actor's gradient sees h_t as it sees the advantage, normalised over the rollout,
         # so lambda weighs the constraint against the task on one scale. Raw h_t is not
         # centred (its mean is near eta ||d|| - C, about -0.7 early: for the actor's gradient a
@@ -593,9 +595,9 @@ def training_batch(args: Args, transitions: Transition, eta):
         # PPO advantage by orders of magnitude. The dual step keeps the raw mean.
         batch["h"] = normalise(h)
     if args.disturber == "learned":
-        batch.update(disturber_sample=tr.disturber_sample,
-                     disturber_log_prob=tr.disturber_log_prob,
-                     disturber_advantage=normalise(disturber_advantage(tr, eta, args)))
+        batch.update(disturber_sample=transitions.disturber_sample,
+                     disturber_log_prob=transitions.disturber_log_prob,
+                     disturber_advantage=normalise(disturber_advantage(transitions, eta, args)))
     return batch, h
 
 
@@ -717,17 +719,16 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
     step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
     disturber. Returns (train state with the new networks, the losses' means)."""
     optimiser, disturber_optimiser = optimisers
-    ts = train_state
     # the actor's log std is state-independent: pi_old's is the parameter before the update
     batch = {**batch, "action_log_std": jnp.broadcast_to(
-        ts.params["actor"]["params"]["log_std"], batch["action"].shape)}
-    stats = (ts.obs_stats, ts.privileged_stats)
+        train_state.params["actor"]["params"]["log_std"], batch["action"].shape)}
+    stats = (train_state.obs_stats, train_state.privileged_stats)
     steps_per_minibatch = args.rollout_length // args.num_minibatches
 
     def minibatch_step(carry, minibatch):
         params, opt_state, d_params, d_opt_state, learning_rate = carry
         grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
-            params, minibatch, networks, stats, ts.lam, args)
+            params, minibatch, networks, stats, train_state.lam, args)
         grads, grad_norms = clip_each_network(grads, args.max_grad_norm)
         metrics.update({f"grad_norm_{name}": norm for name, norm in grad_norms.items()})
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
@@ -736,7 +737,7 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
         params = optax.apply_updates(params, updates)
         if args.disturber == "learned":
             d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, networks.disturber, ts.privileged_stats, args)
+                d_params, minibatch, networks.disturber, train_state.privileged_stats, args)
             d_grads, d_norm = clip_grad_norm(d_grads, args.max_grad_norm)
             d_updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
             d_params = optax.apply_updates(d_params, d_updates)
@@ -761,14 +762,15 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
 
         return jax.lax.scan(minibatch_step, carry, jax.tree.map(minibatches_of, batch))
 
-    rng, epoch_rng = jax.random.split(ts.rng)
-    carry = (ts.params, ts.opt_state, ts.disturber_params, ts.disturber_opt_state,
-             ts.learning_rate)
+    rng, epoch_rng = jax.random.split(train_state.rng)
+    carry = (train_state.params, train_state.opt_state, train_state.disturber_params,
+             train_state.disturber_opt_state, train_state.learning_rate)
     carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(epoch_rng, args.update_epochs))
     params, opt_state, d_params, d_opt_state, learning_rate = carry
-    ts = ts.replace(params=params, opt_state=opt_state, disturber_params=d_params,
-                    disturber_opt_state=d_opt_state, learning_rate=learning_rate, rng=rng)
-    return ts, jax.tree.map(jnp.mean, metrics)
+    train_state = train_state.replace(
+        params=params, opt_state=opt_state, disturber_params=d_params,
+        disturber_opt_state=d_opt_state, learning_rate=learning_rate, rng=rng)
+    return train_state, jax.tree.map(jnp.mean, metrics)
 
 
 # ---------------------------------------------------------------------------------------------

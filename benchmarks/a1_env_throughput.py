@@ -12,13 +12,40 @@ first and last, as runs on a shared machine drift.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import statistics
 import sys
 import time
+from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import run_utils  # noqa: E402
+from run_utils import check_bounds  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    """A1 biped env throughput, and what each extra colliding geom would cost."""
+
+    batch: int = 128
+    """number of envs stepped together"""
+    unroll: int = 25
+    """env steps per timed call"""
+    repeats: int = 3
+    """timed calls per model (median taken)"""
+
+
+def validate(args: Args) -> Args:
+    """Every bad flag as one readable error, before any env is built."""
+    check_bounds(args, ("batch", "unroll", "repeats"), 1)
+    return args
+
+
+if __name__ == "__main__":  # a mistaken flag is answered before the heavy imports below
+    if code := run_utils.run_cli(validate, Args):  # (cli() parses them again: milliseconds)
+        sys.exit(code)
 
 import jax  # noqa: E402
 import mujoco  # noqa: E402
@@ -82,12 +109,8 @@ def measure(env, batch: int, unroll: int, repeats: int) -> tuple[float, float, i
     return batch * unroll / statistics.median(times), compile_s, ncon
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=128)
-    parser.add_argument("--unroll", type=int, default=25, help="env steps per timed call")
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
+def main(args: Args):
+    args = validate(args)
     print(f"batch {args.batch}, mujoco {mujoco.__version__}, jax {jax.__version__}")
     print("| colliding geoms | contact slots | env steps/s | compile (s) |")
     print("| --- | ---: | ---: | ---: |")
@@ -96,5 +119,11 @@ def main():
         print(f"| feet {name} | {ncon} | {rate:,.0f} | {compile_s:.1f} |", flush=True)
 
 
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: argv (default sys.argv[1:]) -> exit code, 0, or 2 after one stderr
+    line `error: ...` (tyro's own parse errors keep its format)."""
+    return run_utils.run_cli(main, Args, argv)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -52,14 +52,59 @@ restart properly, at the price of that extra select.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import functools
 import os
 import statistics
 import sys
 import time
+from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import run_utils  # noqa: E402
+from run_utils import UserError, check_bounds  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    """Throughput of Brax's own PPO (brax.training.agents.ppo.train) on the Aliengo env."""
+
+    num_envs: int = 64
+    """N, environments stepped together"""
+    rollout_length: int = 20
+    """T, env steps of each env per training step"""
+    num_minibatches: int = 4
+    """M, minibatches of N / M whole trajectories each (must divide --num-envs)"""
+    update_epochs: int = 5
+    """E, passes over the batch per training step"""
+    iterations: int = 4
+    """training steps, timed each; at least 3 (brax compiles in the first two)"""
+    terrain: str = "flat"
+    """AliengoConfig.terrain: flat, curriculum or one tile type"""
+    reset_env_info: bool = False
+    """also reset the env's own state.info on auto-reset"""
+
+
+def validate(args: Args) -> Args:
+    """Every bad flag as one readable error, before the env is built; the terrain's name last
+    (it imports JAX)."""
+    check_bounds(args, ("num_envs", "rollout_length", "num_minibatches", "update_epochs"), 1)
+    if args.iterations < 3:
+        raise UserError(f"--iterations: must be >= 3 (brax compiles in the first two), "
+                        f"got {args.iterations}")
+    if args.num_envs % args.num_minibatches:
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
+                        f"--num-envs {args.num_envs}")
+    from envs.terrain import TERRAIN_NAMES
+
+    run_utils.check_choice(args.terrain, TERRAIN_NAMES, "terrain", "terrain")
+    return args
+
+
+if __name__ == "__main__":  # a mistaken flag is answered before the heavy imports below
+    if code := run_utils.run_cli(validate, Args):  # (cli() parses them again: milliseconds)
+        sys.exit(code)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -199,21 +244,18 @@ def measure_brax_ppo(num_envs: int, rollout_length: int, num_minibatches: int,
     }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-envs", type=int, default=64)
-    parser.add_argument("--rollout-length", type=int, default=20)
-    parser.add_argument("--num-minibatches", type=int, default=4)
-    parser.add_argument("--update-epochs", type=int, default=5)
-    parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--terrain", default="flat", help="flat (default) or curriculum, ...")
-    parser.add_argument("--reset-env-info", action="store_true",
-                        help="also reset the env's own state.info on auto-reset")
-    args = parser.parse_args()
+def main(args: Args):
+    args = validate(args)
     print(measure_brax_ppo(args.num_envs, args.rollout_length, args.num_minibatches,
                            args.update_epochs, args.iterations, args.terrain,
                            args.reset_env_info))
 
 
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: argv (default sys.argv[1:]) -> exit code, 0, or 2 after one stderr
+    line `error: ...` (tyro's own parse errors keep its format)."""
+    return run_utils.run_cli(main, Args, argv)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -14,13 +14,52 @@ last table gives each terrain's env steps/s as a ratio to the first's.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import statistics
 import sys
 import time
+from typing import Optional
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import run_utils  # noqa: E402
+from run_utils import UserError, check_bounds  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    """Raw Aliengo env throughput: jit(vmap(env.step)) with random actions and random 100 N
+    forces, beside bare mjx.step on the same model."""
+
+    batch_sizes: tuple[int, ...] = (1, 32, 128, 512)
+    """numbers of envs stepped together (one table row each)"""
+    unroll: int = 50
+    """env steps per timed call"""
+    repeats: int = 5
+    """timed calls per figure (median taken)"""
+    terrains: tuple[str, ...] = ("flat",)
+    """AliengoConfig.terrain values, e.g. flat curriculum; each batch size runs each in turn"""
+
+
+def validate(args: Args) -> Args:
+    """Every bad flag as one readable error, before any env is built; the terrains' names last
+    (they import JAX)."""
+    if not args.batch_sizes or min(args.batch_sizes) < 1:
+        raise UserError(f"--batch-sizes: give one or more sizes >= 1, got {args.batch_sizes}")
+    check_bounds(args, ("unroll", "repeats"), 1)
+    if not args.terrains:
+        raise UserError("--terrains: give one or more terrains")
+    from envs.terrain import TERRAIN_NAMES
+
+    for name in args.terrains:
+        run_utils.check_choice(name, TERRAIN_NAMES, "terrains", "terrain")
+    return args
+
+
+if __name__ == "__main__":  # a mistaken flag is answered before the heavy imports below
+    if code := run_utils.run_cli(validate, Args):  # (cli() parses them again: milliseconds)
+        sys.exit(code)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -83,16 +122,15 @@ def measure(env, batch_size: int, unroll: int, repeats: int) -> dict:
     }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 32, 128, 512])
-    parser.add_argument("--unroll", type=int, default=50, help="env steps per timed call")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--terrains", nargs="+", default=["flat"],
-                        help="AliengoConfig.terrain values, e.g. flat curriculum")
-    args = parser.parse_args()
+def make_env(terrain: str) -> AliengoEnv:
+    """The default env on one terrain."""
+    return AliengoEnv(AliengoConfig(terrain=terrain))
+
+
+def main(args: Args):
+    args = validate(args)
     terrains = list(dict.fromkeys(args.terrains))
-    envs = {name: AliengoEnv(AliengoConfig(terrain=name)) for name in terrains}
+    envs = {name: make_env(name) for name in terrains}
     print("| terrain | batch | env steps/s | physics steps/s | bare mjx.step steps/s "
           "| env / bare | compile (s) |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
@@ -115,5 +153,11 @@ def main():
             print(f"| {b} | " + " | ".join(f"{x:.2f}" for x in ratios) + " |")
 
 
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: argv (default sys.argv[1:]) -> exit code, 0, or 2 after one stderr
+    line `error: ...` (tyro's own parse errors keep its format)."""
+    return run_utils.run_cli(main, Args, argv)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -22,7 +22,7 @@ round (ours / env, ours / brax, ours / plain) with their medians.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -30,10 +30,132 @@ from statistics import median
 import subprocess
 import sys
 import time
+from typing import Optional
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+import run_utils  # noqa: E402
+from run_utils import UserError, check_bounds  # noqa: E402
+
 KINDS = ("env", "ours", "plain", "brax")
 NUM_MINIBATCHES, UPDATE_EPOCHS = 4, 5
+
+
+# ---------------------------------------------------------------------------------------------
+# Args
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Args:
+    """Training throughput against its references: the raw env, plain PPO and Brax's PPO."""
+
+    num_envs: tuple[int, ...] = (128, 512)
+    """numbers of envs stepped together (one table row each)"""
+    rollout_length: int = 20
+    """env steps of each env per iteration"""
+    iterations: int = 3
+    """timed iterations after the first (median taken)"""
+    repeats: int = 3
+    """rounds of all four kinds"""
+    terrain: str = "flat"
+    """AliengoConfig.terrain: flat, curriculum or one tile type"""
+    kinds: tuple[str, ...] = KINDS
+    """what to measure: env, ours, plain, brax (see the module docstring)"""
+    breakdown: bool = False
+    """time ours' rollout and update apart instead"""
+    markdown: Optional[str] = None
+    """also write the tables to this file"""
+
+
+@dataclasses.dataclass
+class ChildArgs:
+    """One measurement, in the process the comparison started for it (--child KIND NUM_ENVS)."""
+
+    child: tuple[str, int]
+    """KIND NUM_ENVS: env, ours, plain, brax or breakdown, at NUM_ENVS envs"""
+    rollout_length: int = 20
+    """as Args'"""
+    iterations: int = 3
+    """as Args'"""
+    terrain: str = "flat"
+    """as Args'"""
+
+
+def check_measurable(kinds, num_envs, rollout_length: int, iterations: int) -> None:
+    """The sizes the measurements of kinds need (else they would fail in their processes)."""
+    if set(kinds) & {"ours", "plain", "breakdown"} and rollout_length % NUM_MINIBATCHES:
+        raise UserError(f"--rollout-length: must be a multiple of {NUM_MINIBATCHES} (ours and "
+                        f"plain cut each env's rollout into {NUM_MINIBATCHES} minibatches), "
+                        f"got {rollout_length}")
+    if "brax" in kinds:
+        if any(n % NUM_MINIBATCHES for n in num_envs):
+            raise UserError(f"--num-envs: brax needs multiples of {NUM_MINIBATCHES} (its "
+                            f"{NUM_MINIBATCHES} minibatches are of whole envs), got "
+                            f"{' '.join(map(str, num_envs))}; or leave brax out of --kinds")
+        if iterations < 2:  # measure_brax runs iterations + 1, and brax needs 3
+            raise UserError(f"--iterations: brax needs at least 2 (it compiles in its first "
+                            f"two iterations), got {iterations}; or leave brax out of --kinds")
+
+
+def check_terrain(terrain: str) -> None:
+    from envs.terrain import TERRAIN_NAMES  # imports JAX (and initialises no device)
+
+    run_utils.check_choice(terrain, TERRAIN_NAMES, "terrain", "terrain")
+
+
+def output_problem(path: str) -> Optional[str]:
+    """Why a file cannot be written at path, or None. Missing parent folders are created when
+    the file is written, so the nearest existing one must be a writable folder."""
+    if not path:
+        return "the path is empty"
+    if os.path.exists(path):
+        if os.path.isdir(path):
+            return f"{path} is a folder, not a file"
+        return None if os.access(path, os.W_OK) else f"{path} is not writable"
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    return None
+
+
+def validate(args: Args) -> Args:
+    """Every bad flag as one readable error, before the first measurement starts; the terrain's
+    name last (it imports JAX)."""
+    if not args.num_envs or min(args.num_envs) < 1:
+        raise UserError(f"--num-envs: give one or more sizes >= 1, got {args.num_envs}")
+    if len(set(args.num_envs)) != len(args.num_envs):
+        raise UserError(f"--num-envs: give each size once, got "
+                        f"{' '.join(map(str, args.num_envs))}")
+    check_bounds(args, ("rollout_length", "iterations", "repeats"), 1)
+    if not args.kinds:
+        raise UserError(f"--kinds: give one or more of {', '.join(KINDS)}")
+    for kind in args.kinds:
+        run_utils.check_choice(kind, KINDS, "kinds", "kind")
+    if len(set(args.kinds)) != len(args.kinds):
+        raise UserError(f"--kinds: give each kind once, got {' '.join(args.kinds)}")
+    check_measurable(("breakdown",) if args.breakdown else args.kinds, args.num_envs,
+                     args.rollout_length, args.iterations)
+    if args.markdown is not None and (problem := output_problem(args.markdown)):
+        raise UserError(f"--markdown: {problem}")
+    check_terrain(args.terrain)
+    return args
+
+
+def validate_child(args: ChildArgs) -> ChildArgs:
+    kind, num_envs = args.child
+    run_utils.check_choice(kind, KINDS + ("breakdown",), "child", "kind")
+    if num_envs < 1:
+        raise UserError(f"--child: NUM_ENVS must be >= 1, got {num_envs}")
+    check_bounds(args, ("rollout_length", "iterations"), 1)
+    check_measurable((kind,), (num_envs,), args.rollout_length, args.iterations)
+    check_terrain(args.terrain)
+    return args
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,7 +250,6 @@ def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terra
 
 
 def child(kind: str, num_envs: int, rollout_length: int, iterations: int, terrain: str):
-    sys.path.insert(0, REPO)
     if kind == "env":
         result = measure_env(num_envs, rollout_length, iterations, terrain)
     elif kind == "brax":
@@ -162,25 +283,14 @@ def run_child(kind: str, num_envs: int, args) -> dict:
     return json.loads(lines[-1][len("RESULT "):])
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--num-envs", type=int, nargs="+", default=[128, 512])
-    parser.add_argument("--rollout-length", type=int, default=20)
-    parser.add_argument("--iterations", type=int, default=3,
-                        help="timed iterations after the first (median taken)")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds of all four kinds")
-    parser.add_argument("--terrain", default="flat")
-    parser.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
-    parser.add_argument("--breakdown", action="store_true",
-                        help="time ours' rollout and update apart instead")
-    parser.add_argument("--markdown", help="also write the tables to this file")
-    parser.add_argument("--child", nargs=2, metavar=("KIND", "NUM_ENVS"), help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.child:
-        child(args.child[0], int(args.child[1]), args.rollout_length, args.iterations,
-              args.terrain)
-        return
+def child_main(args: ChildArgs):
+    args = validate_child(args)
+    child(args.child[0], args.child[1], args.rollout_length, args.iterations, args.terrain)
 
+
+def main(args: Args, argv: Optional[list[str]] = None):
+    """The comparison (argv: the command line, for the markdown file's first line)."""
+    args = validate(args)
     lines = [f"rollout {args.rollout_length} steps, {NUM_MINIBATCHES} minibatches x "
              f"{UPDATE_EPOCHS} epochs, MLPs (512, 256, 128), terrain {args.terrain}, "
              f"{args.repeats} repeats, median of {args.iterations} timed iterations each", ""]
@@ -227,11 +337,23 @@ def main():
                 cells.append(f"**{median(ratios):.2f}** ({', '.join(f'{r:.2f}' for r in ratios)})")
             lines.append(f"| {n} | " + " | ".join(cells) + " |")
     print("\n".join(lines[1:]), flush=True)
-    if args.markdown:
+    if args.markdown is not None:
+        os.makedirs(os.path.dirname(os.path.abspath(args.markdown)), exist_ok=True)
+        command = " ".join(sys.argv[1:] if argv is None else argv)
         with open(args.markdown, "w") as f:
-            f.write(f"`python benchmarks/training_throughput.py {' '.join(sys.argv[1:])}`\n\n")
+            f.write(f"`python benchmarks/training_throughput.py {command}`\n\n")
             f.write("\n".join(lines) + "\n")
 
 
+def cli(argv: Optional[list[str]] = None) -> int:
+    """The command line: argv (default sys.argv[1:]) -> exit code, 0, or 2 after one stderr
+    line `error: ...` (tyro's own parse errors keep its format). With the hidden --child KIND
+    NUM_ENVS (as run_child starts it), one measurement, printed as a RESULT line."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--child" in argv:
+        return run_utils.run_cli(child_main, ChildArgs, argv)
+    return run_utils.run_cli(lambda args: main(args, argv), Args, argv)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -1,18 +1,21 @@
 """Every user mistake is one clear line, before any work starts: {count} mistaken inputs to
-the training scripts, attack_disturber.py, evaluate.py, sim2sim.py, export_policy.py and
-deploy/numpy_policy.py (numbers, paths, malformed files, settings that do not combine, unknown
-flags). Each must exit with code 2 without a traceback and write nothing; a
-mistake the program itself catches is exactly one stderr line `error: ...` holding the expected
-words (and the file's name, for a file), while tyro's own parse errors (a flag it does not
-know, a value of the wrong type) keep tyro's format. The files a case reads stay unchanged.
+the training scripts, attack_disturber.py, evaluate.py, sim2sim.py, export_policy.py,
+deploy/numpy_policy.py, reproduce.py and the four benchmarks (benchmarks/env_throughput.py,
+a1_env_throughput.py, training_throughput.py, brax_ppo.py): numbers, paths, malformed files,
+settings that do not combine, unknown flags. Each must exit with code 2 without a traceback and
+write nothing; a mistake the program itself catches is exactly one stderr line `error: ...`
+holding the expected words (and the file's name, for a file), while tyro's own parse errors (a
+flag it does not know, a value of the wrong type) keep tyro's format. The files a case reads
+stay unchanged.
 
 Each case calls the program's command-line entry (hinf_ppo_aliengo.cli, hinf_ppo_a1_biped.cli,
 attack_disturber.cli, evaluate.cli, sim2sim.main, export_policy.cli, deploy.numpy_policy.cli,
-each taking argv) in this process, from an empty working folder of its
-own, with stdout and stderr captured at the file descriptors; a process would cost about 2 s of
-imports a case. Where a case gets past every check, the first step of real work (the training
-scripts' and the attack's env, evaluate's env, sim2sim's simulation) raises instead of compiling
-or simulating. {scripts} of the cases also
+reproduce.cli and each benchmark's cli, each taking argv) in this process, from an empty working
+folder of its own, with stdout and stderr captured at the file descriptors; a process would cost
+about 2 s of imports a case. Where a case gets past every check, the first step of real work
+(the training scripts' and the attack's env, evaluate's env, sim2sim's simulation, the
+benchmarks' env or measurement, and training_throughput.py's measurement processes) raises
+instead of compiling or simulating. {scripts} of the cases also
 run the actual scripts as processes, for what only a process shows: the `__main__` paths (the
 checks before the heavy imports), the exit code and stderr of the interpreter itself.
 Malformed files are built once in a temporary folder from a valid one.
@@ -504,6 +507,79 @@ def reproduce_cases() -> dict:
     }
 
 
+ENV_BENCH, A1_BENCH, TRAINING_BENCH, BRAX_BENCH = (
+    "benchmarks/env_throughput.py", "benchmarks/a1_env_throughput.py",
+    "benchmarks/training_throughput.py", "benchmarks/brax_ppo.py")
+
+
+def benchmark_cases() -> dict:
+    """The four benchmarks: sizes and counts, sizes a measurement cannot cut, terrains and kinds,
+    training_throughput's --markdown file and its hidden --child mode."""
+    rows = [
+        (ENV_BENCH, "batch-sizes", ["0"], "--batch-sizes: give one or more sizes >= 1"),
+        (ENV_BENCH, "batch-sizes", ["32", "-1"], "--batch-sizes: give one or more sizes >= 1"),
+        (ENV_BENCH, "batch-sizes", [], "--batch-sizes: give one or more sizes >= 1"),
+        (ENV_BENCH, "unroll", ["0"], "--unroll: must be >= 1, got 0"),
+        (ENV_BENCH, "repeats", ["-2"], "--repeats: must be >= 1, got -2"),
+        (ENV_BENCH, "terrains", ["moon"], "--terrains: unknown terrain 'moon'"),
+        (ENV_BENCH, "terrains", ["flat", "lava"], "--terrains: unknown terrain 'lava'"),
+        (ENV_BENCH, "terrains", [], "--terrains: give one or more terrains"),
+        (ENV_BENCH, "unroll", ["1.5"], TYRO),
+        (ENV_BENCH, "batch-sizes", ["many"], TYRO),
+        (ENV_BENCH, "terrain", ["flat"], TYRO),  # the flag is --terrains
+        (A1_BENCH, "batch", ["0"], "--batch: must be >= 1, got 0"),
+        (A1_BENCH, "batch", ["-8"], "--batch: must be >= 1, got -8"),
+        (A1_BENCH, "unroll", ["0"], "--unroll: must be >= 1, got 0"),
+        (A1_BENCH, "unroll", ["-1"], "--unroll: must be >= 1, got -1"),
+        (A1_BENCH, "repeats", ["0"], "--repeats: must be >= 1, got 0"),
+        (A1_BENCH, "batch", ["1.5"], TYRO),
+        (A1_BENCH, "repeats", ["many"], TYRO),
+        (A1_BENCH, "batch", [], TYRO),
+        (A1_BENCH, "terrain", ["flat"], TYRO),  # the biped benchmark has no terrains
+        (TRAINING_BENCH, "num-envs", ["0"], "--num-envs: give one or more sizes >= 1"),
+        (TRAINING_BENCH, "num-envs", [], "--num-envs: give one or more sizes >= 1"),
+        (TRAINING_BENCH, "num-envs", ["128", "128"], "--num-envs: give each size once"),
+        (TRAINING_BENCH, "num-envs", ["130"], "--num-envs: brax needs multiples of 4"),
+        (TRAINING_BENCH, "rollout-length", ["0"], "--rollout-length: must be >= 1, got 0"),
+        (TRAINING_BENCH, "rollout-length", ["5"], "--rollout-length: must be a multiple of 4"),
+        (TRAINING_BENCH, "iterations", ["0"], "--iterations: must be >= 1, got 0"),
+        (TRAINING_BENCH, "iterations", ["1"], "--iterations: brax needs at least 2"),
+        (TRAINING_BENCH, "repeats", ["0"], "--repeats: must be >= 1, got 0"),
+        (TRAINING_BENCH, "kinds", ["env", "fast"], "--kinds: unknown kind 'fast'"),
+        (TRAINING_BENCH, "kinds", ["env", "env"], "--kinds: give each kind once"),
+        (TRAINING_BENCH, "kinds", [], "--kinds: give one or more of env, ours, plain, brax"),
+        (TRAINING_BENCH, "terrain", ["moon"], "--terrain: unknown terrain 'moon'"),
+        (TRAINING_BENCH, "markdown", ["{f}/good"], "--markdown: {f}/good is a folder, not a file"),
+        (TRAINING_BENCH, "markdown", ["{f}/a_file.txt/t.md"],
+         "--markdown: {f}/a_file.txt is a file, not a folder"),
+        (TRAINING_BENCH, "markdown", [""], "--markdown: the path is empty"),
+        (TRAINING_BENCH, "child", ["fast", "8"], "--child: unknown kind 'fast'"),
+        (TRAINING_BENCH, "child", ["env", "0"], "--child: NUM_ENVS must be >= 1"),
+        (TRAINING_BENCH, "num-envs", ["many"], TYRO),
+        (TRAINING_BENCH, "iterations", ["2.5"], TYRO),
+        (TRAINING_BENCH, "breakdown", ["yes"], TYRO),
+        (TRAINING_BENCH, "child", ["env"], TYRO),
+        (BRAX_BENCH, "num-envs", ["0"], "--num-envs: must be >= 1, got 0"),
+        (BRAX_BENCH, "rollout-length", ["-1"], "--rollout-length: must be >= 1, got -1"),
+        (BRAX_BENCH, "num-minibatches", ["0"], "--num-minibatches: must be >= 1, got 0"),
+        (BRAX_BENCH, "num-minibatches", ["3"], "--num-minibatches: 3 does not divide --num-envs"),
+        (BRAX_BENCH, "update-epochs", ["0"], "--update-epochs: must be >= 1, got 0"),
+        (BRAX_BENCH, "iterations", ["2"], "--iterations: must be >= 3"),
+        (BRAX_BENCH, "terrain", ["moon"], "--terrain: unknown terrain 'moon'"),
+        (BRAX_BENCH, "num-envs", ["many"], TYRO),
+        (BRAX_BENCH, "reset-env-info", ["yes"], TYRO),
+        (BRAX_BENCH, "bogus", ["1"], TYRO),
+    ]
+    prefixes = {ENV_BENCH: "env-bench", A1_BENCH: "a1-bench", TRAINING_BENCH: "training-bench",
+                BRAX_BENCH: "brax-bench"}
+    cases = {f"{prefixes[program]}-{flag}-{'_'.join(v or 'empty' for v in values) or 'nothing'}":
+             (program, [f"--{flag}", *values], words) for program, flag, values, words in rows}
+    cases["training-bench-breakdown-rollout-length-6"] = (
+        TRAINING_BENCH, ["--breakdown", "--rollout-length", "6"],
+        "--rollout-length: must be a multiple of 4")
+    return cases
+
+
 def readable_ids(cases: dict) -> dict:
     """Case names usable as test ids and folder names: placeholders dropped, odd characters _."""
     return {re.sub(r"[^A-Za-z0-9_.-]+", "_", name.replace("{f}/", "")): case
@@ -511,10 +587,12 @@ def readable_ids(cases: dict) -> dict:
 
 
 CASES = readable_ids({**training_cases(), **attack_cases(), **reproduce_cases(),
-                      **evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases()})
+                      **evaluate_cases(), **sim2sim_cases(), **export_cases(), **deploy_cases(),
+                      **benchmark_cases()})
 
-# The cases also run as processes of the scripts: two a program, two each of a number, a path,
-# a malformed file and a tyro parse error.
+# The cases also run as processes of the scripts: two a program (one a benchmark; two for
+# training_throughput.py and its hidden child mode), two each of a number, a path, a malformed
+# file and a tyro parse error.
 SCRIPT_CASES = [
     "aliengo-eta-nan",
     "aliengo-num-envs-many",
@@ -529,6 +607,11 @@ SCRIPT_CASES = [
     "deploy-steps-0",
     "deploy-unknown-flag",
     "reproduce-terrain-moon",
+    "env-bench-unroll-0",  # refused before the benchmarks' heavy imports
+    "a1-bench-batch-1.5",
+    "training-bench-markdown-a_file.txt_t.md",
+    "training-bench-child-fast_8",  # the hidden mode the comparison starts its processes in
+    "brax-bench-terrain-moon",  # after them
 ]
 __doc__ = __doc__.format(count=len(CASES), scripts=len(SCRIPT_CASES))
 
@@ -536,10 +619,18 @@ __doc__ = __doc__.format(count=len(CASES), scripts=len(SCRIPT_CASES))
 ENTRIES = {ALIENGO: ("hinf_ppo_aliengo", "cli"), BIPED: ("hinf_ppo_a1_biped", "cli"),
            ATTACK: ("attack_disturber", "cli"), EVALUATE: ("evaluate", "cli"),
            SIM2SIM: ("sim2sim", "main"), EXPORT: ("export_policy", "cli"),
-           DEPLOY: ("deploy.numpy_policy", "cli"), REPRODUCE: ("reproduce", "cli")}
+           DEPLOY: ("deploy.numpy_policy", "cli"), REPRODUCE: ("reproduce", "cli"),
+           ENV_BENCH: ("benchmarks.env_throughput", "cli"),
+           A1_BENCH: ("benchmarks.a1_env_throughput", "cli"),
+           TRAINING_BENCH: ("benchmarks.training_throughput", "cli"),
+           BRAX_BENCH: ("benchmarks.brax_ppo", "cli")}
 # the first step of real work of the programs that have one (minutes of compiling, simulating)
 WORK = (("hinf_ppo_aliengo", "make_training"), ("hinf_ppo_a1_biped", "make_training"),
-        ("attack_disturber", "make_env"), ("evaluate", "make_env"), ("sim2sim", "run"))
+        ("attack_disturber", "make_env"), ("evaluate", "make_env"), ("sim2sim", "run"),
+        ("benchmarks.env_throughput", "make_env"), ("benchmarks.a1_env_throughput", "make_env"),
+        ("benchmarks.training_throughput", "run_child"),  # a measurement's process
+        ("benchmarks.training_throughput", "child"),  # a measurement, in that process
+        ("benchmarks.brax_ppo", "measure_brax_ppo"))
 # warnings Python does not print by default; any other would be a second stderr line
 SILENT_WARNINGS = (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning)
 
@@ -686,3 +777,42 @@ def test_an_unwritable_output_is_refused(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert evaluate.output_problem(str(tmp_path / "new" / "out"), folder=True) is None
     assert evaluate.output_problem(str(tmp_path / "new" / "m.json"), folder=False) is None
+
+
+def test_the_benchmarks_reach_their_work_with_valid_flags(monkeypatch, capfd):
+    """The other side of the benchmark cases: a valid command line passes every check and
+    reaches the function WORK stops the cases at; training_throughput.py's children parse the
+    command lines its parent starts them with (their processes faked, no measuring)."""
+    class Work(Exception):
+        pass
+
+    def work(*args, **kwargs):
+        raise Work
+
+    for program, argv, function in [
+            (ENV_BENCH, ["--batch-sizes", "8", "--terrains", "flat", "stairs_up"], "make_env"),
+            (A1_BENCH, ["--batch", "8"], "make_env"),
+            (BRAX_BENCH, ["--num-envs", "8", "--iterations", "3"], "measure_brax_ppo")]:
+        module = importlib.import_module(ENTRIES[program][0])
+        monkeypatch.setattr(module, function, work)
+        with pytest.raises(Work):
+            module.cli(argv)
+
+    import benchmarks.training_throughput as tt
+
+    started, measured = [], []
+    result = {"env_steps_per_s": 1.0, "first_iteration_s": 1.0, "peak_rss_gib": 1.0}
+
+    def run(command, **kwargs):
+        started.append(command[2:])
+        return subprocess.CompletedProcess(command, 0, "RESULT " + json.dumps(result), "")
+
+    monkeypatch.setattr(tt.subprocess, "run", run)
+    monkeypatch.setattr(tt, "child", lambda *args: measured.append(args))
+    assert tt.cli(["--num-envs", "8", "12", "--rollout-length", "4", "--iterations", "2",
+                   "--repeats", "1", "--terrain", "discrete"]) == 0
+    assert [argv[:3] for argv in started] == [["--child", kind, str(n)] for n in (8, 12)
+                                              for kind in tt.KINDS]
+    assert all(tt.cli(argv) == 0 for argv in started)
+    assert measured == [(kind, n, 4, 2, "discrete") for n in (8, 12) for kind in tt.KINDS]
+    assert "| 12 | ours |" in capfd.readouterr().out

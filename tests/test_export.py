@@ -13,6 +13,7 @@ import pytest
 
 import export_policy
 import hinf_ppo_aliengo as hp
+import run_utils
 from deploy.numpy_policy import NumpyPolicy
 from envs import aliengo, legged
 
@@ -29,12 +30,12 @@ def trained_like_policy(tmp_path_factory):
     stats = hp.RunningStats(jnp.asarray(rng.normal(size=270), jnp.float32),
                             jnp.asarray(rng.uniform(0.01, 4.0, 270), jnp.float32),
                             jnp.float32(1000.0))
-    arrays = {f"actor{k}": v for k, v in hp.flatten_with_names(params).items()}
+    arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(params).items()}
     arrays["obs_mean"], arrays["obs_var"] = np.asarray(stats.mean), np.asarray(stats.var)
     meta = {"robot": "aliengo", "actor_hidden": [64, 32], "obs_size": 270, "action_size": 12,
             "history_length": 6, "action_scale": 0.5, "control_dt": 0.02}
     arrays["__meta__"] = np.array(json.dumps(meta))
-    hp.write_npz(path, arrays)
+    run_utils.write_npz(path, arrays)
     return path, actor, params, stats
 
 

@@ -327,14 +327,22 @@ class TrackEnv:
     def curriculum_move(self, state):
         return terrain.curriculum_move(jnp.abs(state.pipeline_state[0]), jnp.float32(4.0), 8.0)
 
+    # what is tested: the Aliengo env's reset pool and its pick, on this env's physics
+    CURRICULUM_MOVES = AliengoEnv.CURRICULUM_MOVES
+    reset_pool = AliengoEnv.reset_pool
+    restart_states = AliengoEnv.restart_states
 
-def test_batched_env_restarts_each_robot_on_the_level_its_episode_earned():
+
+def test_the_reset_pool_restarts_each_robot_on_the_level_its_episode_earned():
+    """AliengoEnv.reset_pool draws each robot's fresh state one level down, on its level and
+    one up; restart_states picks the one its finished episode earned (the training scripts'
+    BatchedEnv swaps it in)."""
     env = TrackEnv()
     batched = hp.BatchedEnv(env, 4)
     levels = jnp.array([0, 5, 5, 9])
     state = jax.vmap(env.reset_on_tile)(jax.random.split(jax.random.PRNGKey(0), 4), levels,
                                         jnp.arange(4))
-    fresh = batched.fresh_states(state, jax.random.PRNGKey(1))
+    fresh = env.reset_pool(state, jax.random.PRNGKey(1))
     np.testing.assert_array_equal(fresh.info["terrain_level"][:, :3],
                                   [[0, 4, 4], [0, 5, 5], [1, 6, 6]])
     assert 0 <= int(fresh.info["terrain_level"][2, 3]) <= 9  # cleared the top: random level
@@ -344,7 +352,7 @@ def test_batched_env_restarts_each_robot_on_the_level_its_episode_earned():
     action = jnp.stack([speeds, jnp.zeros(4)], axis=1)
     for _ in range(3):
         finished = batched.step(state, action, jnp.zeros((4, 3)))
-        state = hp.tree_where(finished.done > 0, batched.select_fresh(finished, fresh), finished)
+        state = hp.tree_where(finished.done > 0, env.restart_states(finished, fresh), finished)
     np.testing.assert_array_equal(finished.done, 1.0)
     np.testing.assert_array_equal(state.info["terrain_level"][:3], [1, 4, 5])
     assert int(state.info["terrain_level"][3]) == int(fresh.info["terrain_level"][2, 3])
