@@ -1080,9 +1080,8 @@ def main(args: Args) -> dict:
     run_utils.connect_processes(args.coordinator_address, args.num_processes, args.process_id)
     mesh = run_utils.make_mesh(args.num_devices, args.num_envs, args.impl)
     report = print if run_utils.is_main_process() else (lambda *_, **__: None)
+    env, batched_env, networks, optimisers = make_training(args)  # (an env error: no folder)
     run_dir = run_utils.prepare_run_dir(args.run_name, args, resuming=bool(args.resume))
-
-    env, batched_env, networks, optimisers = make_training(args)
     train_state, sharding = init_train_state(args, batched_env, networks, optimisers, mesh)
     if args.resume:
         train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
@@ -1102,8 +1101,8 @@ def main(args: Args) -> dict:
            f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
            f"processes={jax.process_count()} -> {run_dir}", flush=True)
     report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}: "
-           "about 1 min on a 2-core CPU at 64 envs, 4-5 min at 4096 (on a GPU about 1-2 min); "
-           "Ctrl-C stops at once until it is done", flush=True)
+           "on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C stops "
+           "at once until it is done", flush=True)
     logger = Logger(args, run_dir, write=run_utils.is_main_process())
     try:
         train_state, metrics, stopped = run_utils.train_loop(
