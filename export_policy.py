@@ -26,6 +26,7 @@ import tyro
 
 from envs import legged
 from envs.policy import PolicyFileError, load_policy
+from run_utils import output_problem
 
 
 def manifest(policy_meta: dict, layers) -> dict:
@@ -145,28 +146,11 @@ class UserError(Exception):
     """A bad flag or file: reported as one line, exit code 2, no traceback."""
 
 
-def output_problem(path: str) -> Optional[str]:
-    """Why path cannot be written as a folder, or None (as evaluate.output_problem: missing
-    parents are created, so the nearest existing one must be a writable folder)."""
-    if not path:
-        return "the path is empty"
-    if os.path.exists(path):
-        if not os.path.isdir(path):
-            return f"{path} is a file, not a folder"
-        return None if os.access(path, os.W_OK | os.X_OK) else f"{path} is not writable"
-    parent = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        return f"{parent} is a file, not a folder"
-    return None if os.access(parent, os.W_OK | os.X_OK) else f"{parent} is not writable"
-
-
 def main(args: Args) -> None:
     out_dir = args.out_dir
     if out_dir is None:
         out_dir = os.path.join(os.path.dirname(os.path.abspath(args.policy)), "export")
-    problem = output_problem(out_dir)
+    problem = output_problem(out_dir, folder=True)
     if problem:
         raise UserError(f"--out-dir: {problem}")
     if os.path.abspath(os.path.join(out_dir, "policy.npz")) == os.path.abspath(args.policy):

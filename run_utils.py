@@ -313,6 +313,30 @@ def prepare_run_dir(run_name: str, args, resuming: bool) -> str:
     return run_dir
 
 
+def output_problem(path: str, folder: bool) -> Optional[str]:
+    """Why path cannot be written as a folder (or a file), or None. Missing parent folders are
+    created when the output is written, so the nearest existing one must be a writable folder;
+    checked before any work, so that a mistake costs no simulation or training. evaluate.py,
+    sim2sim.py, export_policy.py and the benchmarks check their outputs with it."""
+    if not path:
+        return "the path is empty"
+    if os.path.exists(path):
+        if folder != os.path.isdir(path):
+            return (f"{path} is a folder, not a file" if os.path.isdir(path)
+                    else f"{path} is a file, not a folder")
+        if not os.access(path, os.W_OK | (os.X_OK if folder else 0)):
+            return f"{path} is not writable"
+        return None
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"{parent} is not writable"
+    return None
+
+
 def to_python(metrics: dict) -> dict:
     """Device metrics -> JSON-ready floats; NaN and inf (nothing measured) -> None."""
     out = {}

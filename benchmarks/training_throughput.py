@@ -105,25 +105,6 @@ def check_terrain(terrain: str) -> None:
     run_utils.check_choice(terrain, TERRAIN_NAMES, "terrain", "terrain")
 
 
-def output_problem(path: str) -> Optional[str]:
-    """Why a file cannot be written at path, or None. Missing parent folders are created when
-    the file is written, so the nearest existing one must be a writable folder."""
-    if not path:
-        return "the path is empty"
-    if os.path.exists(path):
-        if os.path.isdir(path):
-            return f"{path} is a folder, not a file"
-        return None if os.access(path, os.W_OK) else f"{path} is not writable"
-    parent = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        return f"{parent} is a file, not a folder"
-    if not os.access(parent, os.W_OK | os.X_OK):
-        return f"{parent} is not writable"
-    return None
-
-
 def validate(args: Args) -> Args:
     """Every bad flag as one readable error, before the first measurement starts; the terrain's
     name last (it imports JAX)."""
@@ -141,7 +122,8 @@ def validate(args: Args) -> Args:
         raise UserError(f"--kinds: give each kind once, got {' '.join(args.kinds)}")
     check_measurable(("breakdown",) if args.breakdown else args.kinds, args.num_envs,
                      args.rollout_length, args.iterations)
-    if args.markdown is not None and (problem := output_problem(args.markdown)):
+    problem = args.markdown is not None and run_utils.output_problem(args.markdown, folder=False)
+    if problem:
         raise UserError(f"--markdown: {problem}")
     check_terrain(args.terrain)
     return args

@@ -772,7 +772,7 @@ def test_an_unwritable_output_is_refused(tmp_path, monkeypatch):
     assert evaluate.output_problem(str(tmp_path / "out"), folder=True) == (
         f"{tmp_path} is not writable")
     assert evaluate.output_problem(str(tmp_path), folder=True) == f"{tmp_path} is not writable"
-    assert export_policy.output_problem(str(tmp_path / "a" / "b")) == (
+    assert export_policy.output_problem(str(tmp_path / "a" / "b"), folder=True) == (
         f"{tmp_path} is not writable")
     monkeypatch.undo()
     assert evaluate.output_problem(str(tmp_path / "new" / "out"), folder=True) is None
