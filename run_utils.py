@@ -7,8 +7,13 @@ they share and what a reader of the method can skip lives here, as in cleanRL's 
 - the command line's error convention (UserError: one `error:` line, exit code 2) and flag checks;
 - devices: the multi-host join, the mesh the environments are split over, sharding helpers;
 - files: npz checkpoints and policy files (plain arrays and a JSON string; never pickle),
-  written atomically, and resuming a run with the settings it was started with;
-- signals: Ctrl-C / SIGTERM stop a run at once while it compiles and cleanly after that.
+  written atomically, resuming a run with the settings it was started with, and the check that
+  an output path can be written before any work;
+- signals: Ctrl-C / SIGTERM stop a run at once while it compiles and cleanly after that;
+- the training loop around a jitted step: logging, checkpoints, the NaN stop.
+
+JAX is imported inside the functions that need it, so that the command line's checks answer
+without loading it.
 """
 
 from __future__ import annotations
@@ -418,14 +423,14 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
     and stops on a NaN (FloatingPointError, the last good checkpoint kept) or on a signal
     (SignalStop: at once while the first iteration compiles, after the running one and saved
     later). Returns (state, the last iteration's metrics, whether a signal stopped it)."""
+    import jax
+
     metrics, stopped = {}, False
     start_iteration = int(state.iteration)
     with SignalStop(report) as stop:
         while int(state.iteration) < iterations and not (stopped := stop.requested()):
             started = time.time()
             state, device_metrics = step(state)
-            import jax
-
             metrics = to_python(jax.device_get(device_metrics))
             iteration = int(state.iteration)
             if not metrics.pop("finite"):
