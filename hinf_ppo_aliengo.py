@@ -785,7 +785,7 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
     rollout_log_std = train_state.disturber_params["params"]["log_std"]  # d_old's
     train_state, transitions, ends = rollout(args, batched_env, networks, train_state)
 
-    # Compute advantage estimation: A for the reward, V_cost's targets, h_t, the disturber's
+    # Compute advantage estimation: A for the reward, V_cost's targets, h_t, the disturber's return
     batch, h = training_batch(args, transitions, train_state.eta)
 
     # Update pi (PPO + lambda L_Hinf), V and V_cost, and the disturber (PPO on C - eta ||d||)
