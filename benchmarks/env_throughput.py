@@ -62,7 +62,6 @@ if __name__ == "__main__":  # a mistaken flag is answered before the heavy impor
         sys.exit(code)
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 from envs import AliengoConfig, AliengoEnv, disturbance  # noqa: E402
 from envs.aliengo import mjx  # noqa: E402  (imported quietly by envs)

@@ -28,7 +28,6 @@ import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 import run_utils
-from envs import disturbance
 from envs.policy import MLPFile
 from tests.helpers import DelayedPushEnv, gae_reference
 

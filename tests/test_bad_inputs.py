@@ -29,7 +29,6 @@ import shutil
 import subprocess
 import sys
 import warnings
-import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
