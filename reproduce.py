@@ -318,8 +318,8 @@ def check_steps(steps: list) -> None:
         for step in steps:
             module = importlib.import_module(PROGRAMS[os.path.basename(step.command[1])])
             try:
-                with contextlib.redirect_stderr(open(os.devnull, "w")):  # tyro's own message
-                    args = tyro.cli(module.Args, args=step.command[2:])
+                with open(os.devnull, "w") as quiet, contextlib.redirect_stderr(quiet):
+                    args = tyro.cli(module.Args, args=step.command[2:])  # (tyro's own message)
                 module.validate(args)
             except SystemExit:
                 raise UserError(f"step '{step.name}': its program does not accept "

@@ -302,17 +302,16 @@ def prepare_run_dir(run_name: str, args, resuming: bool) -> str:
     run_dir = os.path.join("runs", run_name)
     if not is_main_process():
         return run_dir
+    problem = output_problem(run_dir, folder=True)
+    if problem:
+        raise UserError(f"--run-name: cannot write to {run_dir}: {problem}")
     try:
         os.makedirs(run_dir, exist_ok=True)
         args_path = os.path.join(run_dir, "args.json")
         if not (resuming and os.path.exists(args_path)):
             with open(args_path, "w") as f:
                 json.dump(dataclasses.asdict(args), f, indent=2)
-        probe = os.path.join(run_dir, ".write_test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as error:
+    except OSError as error:  # what the check cannot see (a full disk, a race)
         raise UserError(f"--run-name: cannot write to {run_dir}: "
                         f"{error.strerror or error}") from None
     return run_dir

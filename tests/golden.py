@@ -20,7 +20,7 @@ import tempfile
 
 GOLDEN_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data",
                            "golden_metrics.json")
-TIMING_KEYS = {"steps_per_s", "iteration_s", "charts/steps_per_s", "charts/iteration_s"}
+TIMING_KEYS = {"charts/steps_per_s", "charts/iteration_s"}  # wall clock: not compared
 
 
 def comparable(log: list[dict]) -> list[dict]:
