@@ -262,7 +262,7 @@ def biped_bookkeeping(qpos, qvel, geom_xpos, link_contacts, command, stood_up, d
     finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
     standing = env._is_standing(kin, feet)
     falling = env._falls(kin, feet, link_contacts, stood_up, finite)
-    r_ori = rewards.orientation_alignment(kin["v_f"], a1_biped.V_STAR)
+    r_ori = rewards.orientation_alignment(kin["v_f"], kin["v_star"])
     scales = a1_biped.TASK_REWARD_SCALES
     task = r_ori * (scales["tracking_lin_vel"] * rewards.tracking_lin_vel(kin["lin_vel"][:2],
                                                                           command[:2])

@@ -1,9 +1,9 @@
 """Unitree A1 walking on its hind legs in MJX: the paper's biped task (Section 5.4, Table 1).
 
 The robot starts each episode on four legs and has to learn to stand up on its hind legs (trunk
-pitched nose-up so that its x-axis points along v* = (0.2, 0, 1) / norm), then track a small
-velocity command there, while an external force pushes its trunk. Same structure and interface
-as `envs/aliengo.py`, so one training script pattern serves both robots.
+pitched nose-up so that its x-axis points along v* = (0.2, 0, 1) / norm in its heading frame),
+then track a small velocity command there, while an external force pushes its trunk. Same
+structure and interface as `envs/aliengo.py`, so one training script pattern serves both robots.
 
 Brax `Env` interface: `reset(rng) -> State`, `step(state, action) -> State`, both jittable and
 vmappable. Construction takes one `A1BipedConfig`; every bad value is reported there, naming
@@ -71,8 +71,19 @@ JOINT_VEL_LIMITS = np.full(12, 21.0, np.float32)
 KP_NOMINAL = 20.0
 KD_NOMINAL = 0.5
 
-# The ideal orientation of the body x-axis when standing on the hind legs (Appendix C).
+# The ideal orientation of the body x-axis when standing on the hind legs (Appendix C), in the
+# robot's heading frame (x along `heading_yaw`, z up): nearly upright, leaning 0.2 towards the
+# way the robot faces. A world-frame v* would make the task depend on the random reset yaw: a
+# robot facing world -x could then reach r_ori 0.93 at best with a forward lean
+# (docs/paper-readings.md, "biped v*").
 V_STAR = np.array([0.2, 0.0, 1.0], np.float32) / np.linalg.norm([0.2, 0.0, 1.0])
+
+
+def v_star_world(yaw: jnp.ndarray) -> jnp.ndarray:
+    """(3,) V_STAR, a heading-frame vector, in the world frame of a robot heading yaw."""
+    cos_yaw, sin_yaw = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.array([cos_yaw * V_STAR[0] - sin_yaw * V_STAR[1],
+                      sin_yaw * V_STAR[0] + cos_yaw * V_STAR[1], V_STAR[2]])
 ROOT_HEIGHT_CAP = 0.55  # m, Table 1's root height term saturates here
 
 # Table 1, paper names in the comments. Starred terms (R_task) and auxiliary ones; scale
@@ -322,6 +333,7 @@ class A1BipedEnv(Env):
             "ang_vel": ang_vel,
             "gravity": rot.T @ jnp.array([0.0, 0.0, -1.0]),
             "v_f": rot[:, 0],  # the body x-axis in the world frame
+            "v_star": v_star_world(yaw),  # its ideal direction, world frame
             "height": base_pos[2] - self.ground_height(base_pos[:2]),
             "q": data.qpos[7:],
             "qd": data.qvel[6:],
@@ -346,8 +358,8 @@ class A1BipedEnv(Env):
         below = ends[..., 2] - radius[:, None] <= self.ground_height(ends[..., :2])  # (8, 2)
         return jnp.concatenate([trunk[None], jnp.any(below, axis=1)]).astype(jnp.float32)
 
-    def _cos_to_v_star(self, v_f: jnp.ndarray) -> jnp.ndarray:
-        return jnp.dot(v_f, V_STAR) / (jnp.linalg.norm(v_f) + 1e-9)
+    def _cos_to_v_star(self, kin: dict) -> jnp.ndarray:
+        return jnp.dot(kin["v_f"], kin["v_star"]) / (jnp.linalg.norm(kin["v_f"]) + 1e-9)
 
     def _is_standing(self, kin: dict, foot_contacts: jnp.ndarray) -> jnp.ndarray:
         """Up on the hind legs: front feet in the air, base high, body x near v*."""
@@ -355,7 +367,7 @@ class A1BipedEnv(Env):
         return (
             (jnp.sum(foot_contacts[self.front_foot_index]) == 0)
             & (kin["height"] > c.stand_height)
-            & (self._cos_to_v_star(kin["v_f"]) > c.stand_min_cos)
+            & (self._cos_to_v_star(kin) > c.stand_min_cos)
         )
 
     def _falls(self, kin, foot_contacts, link_contacts, stood_up, finite) -> jnp.ndarray:
@@ -458,7 +470,7 @@ class A1BipedEnv(Env):
         # --- rewards (Table 1)
         joint_acc = (kin["qd"] - info["last_joint_vel"]) / c.dt
         command = info["command"]
-        r_ori = rewards.orientation_alignment(kin["v_f"], V_STAR)
+        r_ori = rewards.orientation_alignment(kin["v_f"], kin["v_star"])
         raw = {
             # the tracking terms are gated by r_ori: stand first, then follow the command
             "tracking_lin_vel": rewards.tracking_lin_vel(kin["lin_vel"][:2], command[:2]) * r_ori,

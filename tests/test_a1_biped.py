@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import A1BipedConfig, A1BipedEnv, disturbance, legged, rewards
+from envs import A1BipedConfig, A1BipedEnv, a1_biped, disturbance, legged, rewards
 from envs.a1_biped import (
     DEFAULT_JOINT_POS,
     E_P_LINKS,
@@ -317,6 +317,26 @@ def test_hind_legs_pose_gets_front_feet_reward_and_high_r_ori(nominal):
     assert float(stood.obs["privileged_state"][privileged_slice("stood_up")][0]) == 1.0
     np.testing.assert_array_equal(
         np.asarray(stood.obs["privileged_state"][privileged_slice("foot_contacts")]), [0, 0, 1, 1])
+
+
+@pytest.mark.parametrize("yaw", [0.0, np.pi / 2, np.pi, -2.5])
+def test_v_star_is_reachable_at_every_heading(nominal, yaw):
+    """v* is a heading-frame lean: the hind-legs pose turned to any heading keeps r_ori 1 and
+    counts as standing. With a world-frame v* (the reading not taken), the same pose facing
+    away from world +x scores less, and facing world -x 0.92."""
+    env = nominal.env
+    qpos = hind_legs_qpos(env)
+    turn = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    mujoco.mju_mulQuat(qpos[3:7], turn, qpos[3:7].copy())  # yaw about world z, after the pitch
+    kin = env._kinematics(types.SimpleNamespace(qpos=jnp.asarray(qpos), qvel=jnp.zeros(18)))
+    np.testing.assert_allclose(float(a1_biped.heading_yaw(kin["rot"])),
+                               np.arctan2(np.sin(yaw), np.cos(yaw)), atol=1e-5)
+    assert float(rewards.orientation_alignment(kin["v_f"], kin["v_star"])) == pytest.approx(
+        1.0, abs=1e-5)
+    assert float(env._cos_to_v_star(kin)) == pytest.approx(1.0, abs=1e-5)
+    world_frame = float(rewards.orientation_alignment(kin["v_f"], jnp.asarray(V_STAR)))
+    expected = (0.5 * (0.04 * np.cos(yaw) + 1.0) / 1.04 + 0.5) ** 2  # v*(yaw) . v*(0)
+    assert world_frame == pytest.approx(expected, abs=1e-5)
 
 
 def test_force_accelerates_an_airborne_robot_at_f_over_m(nominal):
