@@ -244,6 +244,7 @@ def policy_arrays(policy: MLPFile) -> dict:
     """The frozen policy's arrays, passed to the jitted step as an argument (not baked into the
     compiled program as constants)."""
     return {"layers": jax.tree.map(jnp.asarray, policy.layers),
+            "estimator": jax.tree.map(jnp.asarray, policy.estimator),
             "obs_mean": jnp.asarray(policy.obs_mean), "obs_var": jnp.asarray(policy.obs_var)}
 
 

@@ -393,6 +393,7 @@ def mlp_arrays(mlp: MLPFile, max_force: Optional[float] = None) -> dict:
     """The network's arrays as a pytree, passed to the jitted rollout as an argument (so that
     policies of one architecture share one compiled program)."""
     arrays = {"layers": tuple((jnp.asarray(k), jnp.asarray(b)) for k, b in mlp.layers),
+              "estimator": tuple((jnp.asarray(k), jnp.asarray(b)) for k, b in mlp.estimator),
               "log_std": jnp.asarray(mlp.log_std), "obs_mean": jnp.asarray(mlp.obs_mean),
               "obs_var": jnp.asarray(mlp.obs_var)}
     if max_force is not None:
@@ -402,7 +403,7 @@ def mlp_arrays(mlp: MLPFile, max_force: Optional[float] = None) -> dict:
 
 def as_mlp(arrays: dict) -> MLPFile:
     return MLPFile(arrays["layers"], arrays["log_std"], arrays["obs_mean"], arrays["obs_var"],
-                   {"max_force": arrays.get("max_force")})
+                   {"max_force": arrays.get("max_force")}, arrays["estimator"])
 
 
 def tree_where(mask, on_true, on_false):

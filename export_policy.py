@@ -3,7 +3,8 @@
     python export_policy.py runs/NAME/policy.npz                 # -> runs/NAME/export/
     python export_policy.py runs/NAME/policy.npz --out-dir deploy_aliengo
 
-Writes `policy.npz` (layer_0_kernel, layer_0_bias, ..., obs_mean, obs_var: float32 arrays) and
+Writes `policy.npz` (layer_0_kernel, layer_0_bias, ..., obs_mean, obs_var: float32 arrays; with
+a velocity estimator also estimator_layer_0_kernel, ...) and
 `policy.json`, the contract a robot-side controller implements: the observation layout (names,
 sizes, scales, order, history), the action scale and clip, default joint positions in the
 joint order, Kp / Kd, and the control rate. `deploy/numpy_policy.py` runs the pair with NumPy
@@ -29,7 +30,7 @@ from envs.policy import PolicyFileError, load_policy
 from run_utils import output_problem
 
 
-def manifest(policy_meta: dict, layers) -> dict:
+def manifest(policy_meta: dict, layers, estimator=()) -> dict:
     """The controller contract for the policy's robot (its env module's constants)."""
     robot = policy_meta["robot"]
     if robot == "aliengo":
@@ -58,6 +59,11 @@ def manifest(policy_meta: dict, layers) -> dict:
         "source": policy_meta,
         "network": {"layers": [list(k.shape) for k, _ in layers], "activation": "elu",
                     "output": "action (the Gaussian's mean)"},
+        **({"estimator": {
+            "layers": [list(k.shape) for k, _ in estimator], "activation": "elu",
+            "input": "the normalised observation",
+            "output": "base linear velocity (base frame, m/s x 2.0), appended to the normalised "
+                      "observation to form the network's input"}} if estimator else {}),
         "observation": {
             "frame": frame,
             "frame_size": legged.PROPRIO_SIZE,
@@ -110,7 +116,9 @@ def export(policy_path: str, out_dir: str) -> tuple[str, str]:
     arrays = {"obs_mean": policy.obs_mean, "obs_var": policy.obs_var}
     for i, (kernel, bias) in enumerate(policy.layers):
         arrays[f"layer_{i}_kernel"], arrays[f"layer_{i}_bias"] = kernel, bias
-    text = json.dumps(manifest(policy.meta, policy.layers), indent=2)
+    for i, (kernel, bias) in enumerate(policy.estimator):
+        arrays[f"estimator_layer_{i}_kernel"], arrays[f"estimator_layer_{i}_bias"] = kernel, bias
+    text = json.dumps(manifest(policy.meta, policy.layers, policy.estimator), indent=2)
     os.makedirs(out_dir, exist_ok=True)
     npz_path = os.path.join(out_dir, "policy.npz")
     json_path = os.path.join(out_dir, "policy.json")

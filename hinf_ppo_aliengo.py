@@ -36,7 +36,7 @@ from flax import linen as nn
 from flax import struct
 
 import run_utils
-from envs import AliengoConfig, AliengoEnv, disturbance, legged, terrain
+from envs import AliengoConfig, AliengoEnv, aliengo, disturbance, legged, terrain
 from envs.aliengo import R_TASK_MAX
 from run_utils import UserError, check_bounds, flag
 
@@ -135,6 +135,14 @@ class Args:
     """hidden layers of the actor (ELU)"""
     critic_hidden: tuple[int, ...] = (512, 256, 128)
     """hidden layers of V, V_cost and the disturber (ELU)"""
+    velocity_estimator: bool = True
+    """give the actor an estimate of its base linear velocity, from a network that regresses
+    the true velocity on the actor's observation history (HIMLoco's estimator, the paper's
+    baseline). Without it the actor cannot tell its speed: it ran 1.65 m/s at a 1.0 command"""
+    estimator_hidden: tuple[int, ...] = (256, 128)
+    """hidden layers of the velocity estimator (ELU)"""
+    estimator_coef: float = 1.0
+    """weight of the estimator's mean squared error in the loss"""
 
     # --- disturber and H-infinity
     variant: Optional[str] = None
@@ -261,17 +269,33 @@ class ValueFunction(nn.Module):
 
 
 class Networks(NamedTuple):
-    actor: GaussianPolicy  # pi(a|s), on the actor observation
+    actor: GaussianPolicy  # pi(a|s), on the actor observation (and the velocity estimate)
     critic: ValueFunction  # V(s), on the privileged observation
     cost_critic: ValueFunction  # V_cost(s), in units of worst_cost_to_go
     disturber: GaussianPolicy  # d(s), a force in units of max force
+    estimator: Optional[MLP]  # base linear velocity from the actor observation, or None
 
 
 def make_networks(args: Args, env: AliengoEnv) -> Networks:
     return Networks(actor=GaussianPolicy(args.actor_hidden, env.action_size, args.init_action_std),
                     critic=ValueFunction(args.critic_hidden),
                     cost_critic=ValueFunction(args.critic_hidden),
-                    disturber=GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std))
+                    disturber=GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std),
+                    estimator=MLP(args.estimator_hidden, 3) if args.velocity_estimator else None)
+
+
+ESTIMATE_SIZE = 3  # the estimator's output: base-frame linear velocity x OBS_SCALES["lin_vel"]
+LIN_VEL = aliengo.privileged_slice("lin_vel")  # its target in the privileged observation
+
+
+def actor_input(networks: Networks, params: dict, obs_norm):
+    """(the actor's input, the velocity estimate or None). The estimate joins the normalised
+    observation with its gradient stopped: the estimator learns only from its regression to
+    the true velocity, as HIMLoco's does, not from the policy's objective."""
+    if networks.estimator is None:
+        return obs_norm, None
+    velocity = networks.estimator.apply(params["estimator"], obs_norm)  # (..., 3)
+    return jnp.concatenate([obs_norm, jax.lax.stop_gradient(velocity)], axis=-1), velocity
 
 
 def gaussian_log_prob(x, mean, log_std):
@@ -445,7 +469,8 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
         obs_norm = train_state.obs_stats.normalise(env_state.obs["state"])
         privileged_obs_norm = train_state.privileged_stats.normalise(
             env_state.obs["privileged_state"])
-        mean, log_std = networks.actor.apply(params["actor"], obs_norm)
+        mean, log_std = networks.actor.apply(params["actor"],
+                                             actor_input(networks, params, obs_norm)[0])
         action = mean + jnp.exp(log_std) * jax.random.normal(k_action, mean.shape)
         force, d_sample, d_log_prob = disturbance_force(
             args, networks.disturber, train_state.disturber_params, privileged_obs_norm,
@@ -621,7 +646,8 @@ def actor_critic_loss(params, batch, networks: Networks, stats, lam, args):
     obs_stats, privileged_stats = stats
     obs_norm = obs_stats.normalise(batch["obs"])
     privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
-    mean, log_std = networks.actor.apply(params["actor"], obs_norm)
+    actor_obs, velocity = actor_input(networks, params, obs_norm)
+    mean, log_std = networks.actor.apply(params["actor"], actor_obs)
     log_prob = gaussian_log_prob(batch["action"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["log_prob"])
     ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
@@ -643,6 +669,11 @@ def actor_critic_loss(params, batch, networks: Networks, stats, lam, args):
             batch["cost_value"] / scale, batch["cost_return"] / scale, args.clip_coef)
         metrics.update(cost_value_loss=cost_value_loss)
     loss = -objective + args.vf_coef * (value_loss + cost_value_loss) - args.ent_coef * entropy
+    if velocity is not None:  # squared error, summed over x, y, z, in the observation's scale
+        estimator_loss = jnp.mean(jnp.sum(
+            jnp.square(velocity - batch["privileged_obs"][..., LIN_VEL]), axis=-1))
+        loss = loss + args.estimator_coef * estimator_loss
+        metrics.update(estimator_loss=estimator_loss)
     kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
     metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
                    clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
@@ -901,11 +932,15 @@ def init_train_state(args, batched_env, networks: Networks, optimisers, mesh):
         rng = jax.random.PRNGKey(args.seed)
         rng, k_env, k_actor, k_critic, k_cost, k_dist = jax.random.split(rng, 6)
         k_env, k_clock = jax.random.split(k_env)
+        estimate_size = 0 if networks.estimator is None else ESTIMATE_SIZE
         params = {
-            "actor": networks.actor.init(k_actor, jnp.zeros((1, obs_size))),
+            "actor": networks.actor.init(k_actor, jnp.zeros((1, obs_size + estimate_size))),
             "critic": networks.critic.init(k_critic, jnp.zeros((1, privileged_size))),
             "cost_critic": networks.cost_critic.init(k_cost, jnp.zeros((1, privileged_size))),
         }
+        if networks.estimator is not None:  # its own key, so the others' draws do not change
+            params["estimator"] = networks.estimator.init(jax.random.fold_in(k_actor, 1),
+                                                          jnp.zeros((1, obs_size)))
         disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
         return TrainState(
             params=params,
@@ -1007,7 +1042,8 @@ def validate(args: Args) -> Args:
     run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
     check_bounds(args, ("eta",), 0.0, low_open=True)
     check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
-                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm"), 0.0)
+                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm",
+                        "estimator_coef"), 0.0)
     if args.disturber != "none" and args.max_force == 0:
         raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; "
                         "use --disturber none")
@@ -1017,7 +1053,7 @@ def validate(args: Args) -> Args:
     check_bounds(args, ("gamma", "gae_lambda", "terrain_difficulty"), 0.0, 1.0)
     # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
     check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
-    run_utils.check_layers(args, ("actor_hidden", "critic_hidden"))
+    run_utils.check_layers(args, ("actor_hidden", "critic_hidden", "estimator_hidden"))
     if args.force_curriculum_iterations is None:
         args.force_curriculum_iterations = args.iterations
     check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
@@ -1049,9 +1085,11 @@ def validate(args: Args) -> Args:
 def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv):
     """Policy-only file for evaluation and export: actor weights, the actor observation's
     normaliser, and what a user needs to run it (JSON in "__meta__")."""
-    actor_params, obs_stats = run_utils.to_host((train_state.params["actor"],
-                                                 train_state.obs_stats))
-    arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(actor_params).items()}
+    params, obs_stats = run_utils.to_host((train_state.params, train_state.obs_stats))
+    arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(params["actor"]).items()}
+    if "estimator" in params:  # the file's reader runs it first (envs/policy.py)
+        arrays.update({f"estimator{k}": v for k, v in
+                       run_utils.flatten_with_names(params["estimator"]).items()})
     arrays["obs_mean"] = np.asarray(obs_stats.mean)
     arrays["obs_var"] = np.asarray(obs_stats.var)
     meta = {
@@ -1062,6 +1100,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
         "history_length": env.config.history_length, "action_scale": env.config.action_scale,
         "control_dt": env.dt, "normaliser_clip": 10.0,
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
+        "velocity_estimator": args.velocity_estimator,
     }
     run_utils.write_npz(path, arrays, meta)
 

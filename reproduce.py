@@ -7,6 +7,7 @@ continuous, sudden, attack) on every terrain (flat, rough slope, stairs, discret
 policies under the x and y impulses, and builds the paper-style figures, a summary table and a
 timing record into one folder.
 
+    python reproduce.py --budget cpu               # walking policies on this CPU (hours)
     python reproduce.py --budget small             # this 2-core CPU, under an hour
     python reproduce.py --budget paper             # the paper's sizes (a GPU, days)
     python reproduce.py --budget tiny              # minutes: only proves the pipeline runs
@@ -44,22 +45,38 @@ BIPED_VARIANTS = {"ours": "ours", "baseline": "baseline"}
 ALIENGO_PROTOCOLS = ("none", "continuous", "sudden", "attack")
 # The paper's figures use rough slopes, stairs and discrete height fields; flat for reference.
 TERRAINS = ("flat", "rough_slope_up", "stairs_up", "discrete")
+# Iterations of the cpu budget's training runs: where plain PPO walks (README).
+CPU_ITERATIONS = 700
 TERRAIN_TITLES = {"flat": "flat", "rough_slope_up": "rough slopes", "stairs_up": "stairs",
                   "discrete": "discrete height field"}
 
 # Sizes per budget. train / biped_train / attack: (num_envs, rollout_length, iterations).
+# train_terrain: the Aliengo's training floor (None: the script's default, the curriculum map);
+# attack_terrain: the attackers'; terrains: the evaluation floors unless --terrains says;
+# gain_forces: the attackers' force bounds (N) of the empirical H-infinity gain (fig_gain.png).
 BUDGETS = {
     # The paper: 4096 envs x 100 steps, 5000 iterations (biped 10000), attackers 500 (Sec. 5).
     "paper": {"train": (4096, 100, 5000), "biped_train": (4096, 100, 10000),
               "attack": (4096, 100, 500), "seeds": 32, "episode_s": 20.0,
-              "biped_episode_s": 20.0},
+              "biped_episode_s": 20.0, "train_terrain": None, "attack_terrain": "curriculum",
+              "terrains": TERRAINS, "gain_forces": (25, 50, 100)},
+    # Walking policies on this 2-core CPU, on flat ground: CPU_ITERATIONS of 512 x 24 steps
+    # per policy (README, "A CPU recipe that walks"), attackers of 128 x 24 x 100 steps, the
+    # paper's evaluation (32 seeds of 20 s at 1.0 m/s). Hours per policy: run it over
+    # sessions; finished steps are skipped and a stopped training resumes.
+    "cpu": {"train": (512, 24, CPU_ITERATIONS), "biped_train": (512, 24, CPU_ITERATIONS),
+            "attack": (128, 24, 100), "seeds": 32, "episode_s": 20.0, "biped_episode_s": 20.0,
+            "train_terrain": "flat", "attack_terrain": "flat", "terrains": ("flat",),
+            "gain_forces": (25, 50, 100)},
     # A 2-core CPU in under an hour: each process compiles for about a minute, so the runs are
     # short (training: 64 x 24 x 30 = 46k env steps per policy, about 1/45000 of the paper's).
     "small": {"train": (64, 24, 30), "biped_train": (64, 24, 30), "attack": (64, 24, 20),
-              "seeds": 8, "episode_s": 10.0, "biped_episode_s": 20.0},
+              "seeds": 8, "episode_s": 10.0, "biped_episode_s": 20.0, "train_terrain": None,
+              "attack_terrain": "curriculum", "terrains": TERRAINS, "gain_forces": ()},
     # Proves the pipeline, nothing else: 2 iterations, 3 seeds, episodes with one push.
     "tiny": {"train": (16, 8, 2), "biped_train": (16, 8, 2), "attack": (16, 8, 2),
-             "seeds": 3, "episode_s": 4.6, "biped_episode_s": 5.4},
+             "seeds": 3, "episode_s": 4.6, "biped_episode_s": 5.4, "train_terrain": None,
+             "attack_terrain": "curriculum", "terrains": TERRAINS, "gain_forces": (25, 100)},
 }
 
 
@@ -69,8 +86,9 @@ class Args:
     """tiny (minutes: the pipeline only) | small (this CPU, under an hour) | paper (a GPU)"""
     out_dir: Optional[str] = None
     """figures, summary and timings; default docs/reproduce_{budget}"""
-    terrains: tuple[str, ...] = TERRAINS
-    """evaluation terrains (flat or tile types of envs/terrain.py)"""
+    terrains: Optional[tuple[str, ...]] = None
+    """evaluation terrains (flat or tile types of envs/terrain.py); default the budget's (flat
+    for cpu, flat and the paper's three for the others)"""
     difficulty: float = 0.5
     """difficulty of the evaluation terrains"""
     seed: int = 1
@@ -109,37 +127,51 @@ def plan(args: Args) -> tuple[list, dict]:
     py = sys.executable
     steps, where = [], {"aliengo": {}, "attackers": {}, "biped": {}, "eval": {}}
 
-    def train(script: str, robot: str, variant: str, sizes: tuple) -> str:
+    def train(script: str, robot: str, variant: str, sizes: tuple, floor=()) -> str:
         envs, rollout, iterations = sizes
         name = run_name(args.budget, robot, variant)
         policy = os.path.join("runs", name, "policy.npz")
         steps.append(Step(f"train {robot} {variant}", [
             py, script, "--variant", variant, "--num-envs", str(envs),
             "--rollout-length", str(rollout), "--iterations", str(iterations),
-            "--seed", str(args.seed), "--run-name", name, "--save-every", str(iterations)],
-            policy, iterations))
+            "--seed", str(args.seed), "--run-name", name, *floor,
+            "--save-every", str(min(iterations, 50))], policy, iterations))
         return policy
 
+    floor = ("--terrain", b["train_terrain"]) if b["train_terrain"] else ()
     for variant in ALIENGO_VARIANTS:
-        where["aliengo"][variant] = train("hinf_ppo_aliengo.py", "aliengo", variant, b["train"])
+        where["aliengo"][variant] = train("hinf_ppo_aliengo.py", "aliengo", variant, b["train"],
+                                          floor)
     if not args.skip_biped:
         for variant in BIPED_VARIANTS:
             where["biped"][variant] = train("hinf_ppo_a1_biped.py", "a1_biped", variant,
                                             b["biped_train"])
     have_attack = os.path.isfile(os.path.join(REPO, "attack_disturber.py"))
     where["attack_available"] = have_attack
-    if have_attack:
+    where["gain"] = {}  # force bound (N) -> {variant: attacker file}
+
+    def attack(variant: str, policy: str, max_force: int) -> str:
         envs, rollout, iterations = b["attack"]
+        suffix = "" if max_force == 100 else f"_{max_force}N"
+        name = run_name(args.budget, "aliengo", variant) + "__attacker" + suffix
+        attacker = os.path.join("runs", name, "attacker.npz")
+        # one attacker per policy and force bound, on the budget's attack floor (the
+        # curriculum map holds every terrain type)
+        steps.append(Step(f"attack aliengo {variant}{suffix.replace('_', ' ')}", [
+            py, "attack_disturber.py", "--policy", policy, "--iterations", str(iterations),
+            "--max-force", str(max_force), "--num-envs", str(envs),
+            "--rollout-length", str(rollout), "--terrain", b["attack_terrain"],
+            "--seed", str(args.seed), "--run-name", name], attacker))
+        return attacker
+
+    if have_attack:
         for variant, policy in where["aliengo"].items():
-            name = run_name(args.budget, "aliengo", variant) + "__attacker"
-            attacker = os.path.join("runs", name, "attacker.npz")
-            where["attackers"][variant] = attacker
-            # one attacker per policy, trained on the training map (all terrain types)
-            steps.append(Step(f"attack aliengo {variant}", [
-                py, "attack_disturber.py", "--policy", policy, "--iterations", str(iterations),
-                "--max-force", "100", "--num-envs", str(envs), "--rollout-length", str(rollout),
-                "--terrain", "curriculum", "--seed", str(args.seed), "--run-name", name],
-                attacker))
+            where["attackers"][variant] = attack(variant, policy, 100)
+        for max_force in b["gain_forces"]:
+            where["gain"][max_force] = {
+                variant: where["attackers"][variant] if max_force == 100
+                else attack(variant, policy, max_force)
+                for variant, policy in where["aliengo"].items()}
     eval_root = os.path.join("runs", f"reproduce_{args.budget}", "eval")
     policies = list(where["aliengo"].values())
     labels = list(where["aliengo"])
@@ -159,6 +191,21 @@ def plan(args: Args) -> tuple[list, dict]:
                     "--attacker", *where["attackers"].values()]
             steps.append(Step(f"evaluate {protocol} on {terrain_name}", command,
                               os.path.join(out, "metrics.json")))
+    # The empirical H-infinity gain: each policy against its attackers of growing force bound,
+    # on the first evaluation floor (the 100 N point is the attack protocol's evaluation there).
+    where["gain_eval"] = {}
+    for max_force, attackers in where["gain"].items():
+        if max_force == 100:
+            where["gain_eval"][max_force] = where["eval"][("attack", args.terrains[0])]
+            continue
+        out = os.path.join(eval_root, f"attack_{max_force}N__{args.terrains[0]}")
+        where["gain_eval"][max_force] = os.path.join(out, "metrics.json")
+        steps.append(Step(f"evaluate attack {max_force} N on {args.terrains[0]}", [
+            py, "evaluate.py", "--policy", *policies, "--labels", *labels,
+            "--attacker", *attackers.values(), "--protocol", "attack",
+            "--terrain", args.terrains[0], "--difficulty", str(args.difficulty),
+            "--seeds", str(b["seeds"]), "--episode-s", str(b["episode_s"]),
+            "--seed", str(args.eval_seed), "--out-dir", out], os.path.join(out, "metrics.json")))
     if not args.skip_biped:
         out = os.path.join(eval_root, "biped-impulse__flat")
         where["eval"][("biped-impulse", "flat")] = os.path.join(out, "metrics.json")
@@ -183,6 +230,14 @@ def done(step: Step) -> bool:
             return json.loads(str(data["__meta__"])).get("iteration") == step.iterations
     except Exception:
         return False
+
+
+def resumable(step: Step) -> Optional[str]:
+    """The checkpoint of a training step's run, if one was left by an earlier invocation."""
+    if step.iterations is None:
+        return None
+    checkpoint = os.path.join(os.path.dirname(step.output), "checkpoint.npz")
+    return checkpoint if os.path.isfile(os.path.join(REPO, checkpoint)) else None
 
 
 def shell_line(command: list) -> str:
@@ -242,6 +297,29 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         fig.savefig(path, dpi=120)
         plt.close(fig)
         paths.append(path)
+    gain = gain_points(where)
+    if gain:
+        fig, ax = plt.subplots(figsize=(5.6, 4.0))
+        for k, (variant, points) in enumerate(gain.items()):
+            colour = f"C{k}"
+            force = [p["force_N"]["mean"] for p in points]
+            ax.errorbar(force, [p["cost"]["mean"] for p in points],
+                        xerr=[p["force_N"]["ci95"] or 0.0 for p in points],
+                        yerr=[p["cost"]["ci95"] or 0.0 for p in points], color=colour,
+                        marker="o", capsize=3, label=ALIENGO_VARIANTS[variant])
+            eta = points[0]["eta"]
+            if eta is not None:  # the eta-optimal bound C <= eta ||d||, ||d|| in units of 100 N
+                top = max(force) * 1.1
+                ax.plot([0, top], [0, eta * top / TRAINING_MAX_FORCE_N], color=colour, ls="--",
+                        lw=1, label=f"eta ||d|| (eta {eta:.2f}, end of training)")
+        ax.set_xlabel("mean attacker force ||d|| (N)")
+        ax.set_ylabel("mean cost C per step")
+        ax.set_title(f"Empirical H-infinity gain: attackers of {', '.join(map(str, where['gain']))}"
+                     f" N on {args.terrains[0]}", fontsize=9)
+        ax.legend(fontsize=7)
+        path = os.path.join(out_dir, "fig_gain.png")
+        evaluate.save_figure(fig, path)
+        paths.append(path)
     biped = load_result(os.path.join(REPO, where["eval"].get(("biped-impulse", "flat"), "")),
                         BIPED_VARIANTS)
     if biped is not None:
@@ -252,6 +330,38 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         evaluate.save_figure(fig, path)
         paths.append(path)
     return paths
+
+
+TRAINING_MAX_FORCE_N = 100.0  # the Aliengo script's --max-force: the unit of ||d|| in eta ||d||
+
+
+def final_eta(policy: str) -> Optional[float]:
+    """The eta a policy's run ended training with (the last record of its metrics.jsonl)."""
+    path = os.path.join(REPO, os.path.dirname(policy), "metrics.jsonl")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        lines = [line for line in f if line.strip()]
+    if not lines:
+        return None
+    last = json.loads(lines[-1])
+    return last.get("hinf/eta", last.get("eta"))
+
+
+def gain_points(where: dict) -> dict:
+    """{variant: [{max_force, force_N, cost, eta}, ...]} from the gain evaluations there are,
+    force_N and cost each {"mean", "ci95"} over seeds."""
+    points = {}
+    for max_force, path in sorted(where.get("gain_eval", {}).items()):
+        result = load_result(os.path.join(REPO, path), {})
+        if result is None:
+            continue
+        for run in result["runs"]:
+            a = run["aggregate"]
+            points.setdefault(run["label"], []).append({
+                "max_force": max_force, "force_N": a["mean_force_N"], "cost": a["mean_cost"],
+                "eta": final_eta(where["aliengo"][run["label"]])})
+    return points
 
 
 PROTOCOL_TITLES = {
@@ -286,6 +396,21 @@ def summary_table(args: Args, where: dict) -> str:
                              f"{fmt(a, 'mean_vx')} | {fmt(a, 'tracking_error')} | "
                              f"{fmt(a, 'fell')} | {fmt(a, 'time_to_first_fall_s', 1)} | "
                              f"{fmt(a, 'mean_cost')} |")
+    gain = gain_points(where)
+    if gain:
+        lines += ["", "Empirical H-infinity gain (attackers of growing force bound): C / ||d|| "
+                      "with ||d|| in units of 100 N, against the eta the policy ended training "
+                      "with (eta-optimal: C / ||d|| below eta).", "",
+                  "| policy | attacker bound (N) | mean force (N) | mean cost C | C / ||d|| | "
+                  "eta at the end of training |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        for variant, points in gain.items():
+            for p in points:
+                ratio = p["cost"]["mean"] / max(p["force_N"]["mean"] / TRAINING_MAX_FORCE_N,
+                                                1e-9)
+                eta = "-" if p["eta"] is None else f"{p['eta']:.3f}"
+                lines.append(f"| {ALIENGO_VARIANTS[variant]} | {p['max_force']} | "
+                             f"{fmt(p, 'force_N', 1)} | {fmt(p, 'cost', 3)} | {ratio:.3f} | "
+                             f"{eta} |")
     biped = load_result(os.path.join(REPO, where["eval"].get(("biped-impulse", "flat"), "")),
                         BIPED_VARIANTS)
     if biped is not None:
@@ -331,6 +456,8 @@ def check_steps(steps: list) -> None:
 def main(args: Args) -> int:
     if args.budget not in BUDGETS:
         raise UserError(f"--budget: choose one of {', '.join(BUDGETS)}, got {args.budget!r}")
+    if args.terrains is None:
+        args.terrains = BUDGETS[args.budget]["terrains"]
     if not 0.0 <= args.difficulty <= 1.0:  # (nan fails this too)
         raise UserError(f"--difficulty: must be in [0, 1], got {args.difficulty}")
     if not args.terrains or len(set(args.terrains)) != len(args.terrains):
@@ -368,6 +495,9 @@ def main(args: Args) -> int:
             print(f"[{i}/{len(steps)}] {step.name}: done already ({step.output})", flush=True)
             timings.append(dict(previous.get(step.name, {"step": step.name}), skipped=True))
             continue
+        checkpoint = resumable(step)
+        if checkpoint and not args.force:  # a training run stopped before its last iteration
+            step = dataclasses.replace(step, command=step.command + ["--resume", checkpoint])
         print(f"[{i}/{len(steps)}] {step.name}: {shell_line(step.command)}", flush=True)
         t0 = time.time()
         code = subprocess.call(step.command, cwd=REPO)

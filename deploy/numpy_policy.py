@@ -107,28 +107,51 @@ def _read_manifest(json_path: str) -> dict:
     return manifest
 
 
+def _layers(arrays: dict, prefix: str, npz_path: str) -> list:
+    """[(kernel, bias), ...] stored as {prefix}0_kernel, {prefix}0_bias, ...; [] if none."""
+    layers = []
+    while f"{prefix}{len(layers)}_kernel" in arrays:
+        i = len(layers)
+        kernel, bias = arrays[f"{prefix}{i}_kernel"], arrays.get(f"{prefix}{i}_bias")
+        if bias is None:
+            raise ExportFileError(f"{npz_path}: {prefix}{i}_bias is missing")
+        inputs = layers[-1][0].shape[1] if layers else None
+        if (kernel.ndim != 2 or bias.shape != (kernel.shape[1],)
+                or inputs not in (None, kernel.shape[0])):
+            raise ExportFileError(f"{npz_path}: {prefix}{i} has kernel {kernel.shape} and bias "
+                                  f"{bias.shape}, which do not chain")
+        layers.append((kernel, bias))
+    return layers
+
+
+def _forward(layers, x):
+    for i, (kernel, bias) in enumerate(layers):
+        x = x @ kernel + bias
+        if i < len(layers) - 1:
+            x = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))  # ELU
+    return x
+
+
 class NumpyPolicy:
     def __init__(self, npz_path: str, json_path: str):
         """Raises ExportFileError (one line) for a missing or malformed file."""
         arrays = _read_arrays(npz_path)
         self.manifest = _read_manifest(json_path)
-        self.layers = []
-        while f"layer_{len(self.layers)}_kernel" in arrays:
-            i = len(self.layers)
-            kernel, bias = arrays[f"layer_{i}_kernel"], arrays.get(f"layer_{i}_bias")
-            if bias is None:
-                raise ExportFileError(f"{npz_path}: layer_{i}_bias is missing")
-            inputs = self.layers[-1][0].shape[1] if self.layers else None
-            if (kernel.ndim != 2 or bias.shape != (kernel.shape[1],)
-                    or inputs not in (None, kernel.shape[0])):
-                raise ExportFileError(f"{npz_path}: layer_{i} has kernel {kernel.shape} and bias "
-                                      f"{bias.shape}, which do not chain")
-            self.layers.append((kernel, bias))
+        self.layers = _layers(arrays, "layer_", npz_path)
         if not self.layers:
             raise ExportFileError(f"{npz_path}: no layer_0_kernel (not an exported policy)")
+        # a velocity estimator, when the policy has one: its output joins the network's input
+        self.estimator = _layers(arrays, "estimator_layer_", npz_path)
         if "obs_mean" not in arrays or "obs_var" not in arrays:
             raise ExportFileError(f"{npz_path}: obs_mean or obs_var is missing")
         self.obs_size, self.action_size = self.layers[0][0].shape[0], self.layers[-1][0].shape[1]
+        if self.estimator:
+            self.obs_size = self.estimator[0][0].shape[0]
+            estimate_size = self.estimator[-1][0].shape[1]
+            if self.layers[0][0].shape[0] != self.obs_size + estimate_size:
+                raise ExportFileError(
+                    f"{npz_path}: layer_0 reads {self.layers[0][0].shape[0]} inputs, not the "
+                    f"{self.obs_size} observations plus the estimator's {estimate_size} outputs")
         for name in ("obs_mean", "obs_var"):
             if arrays[name].shape != (self.obs_size,):
                 raise ExportFileError(f"{npz_path}: {name} has shape {arrays[name].shape}, the "
@@ -154,11 +177,9 @@ class NumpyPolicy:
         """The deterministic action for a raw (unnormalised) observation (..., obs_size)."""
         x = np.clip((np.asarray(observation, np.float64) - self.obs_mean) / self.obs_std,
                     -10.0, 10.0)
-        for i, (kernel, bias) in enumerate(self.layers):
-            x = x @ kernel + bias
-            if i < len(self.layers) - 1:
-                x = np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))  # ELU
-        return x
+        if self.estimator:
+            x = np.concatenate([x, _forward(self.estimator, x)], axis=-1)
+        return _forward(self.layers, x)
 
     def joint_targets(self, action: np.ndarray) -> np.ndarray:
         return self.default_joint_pos + self.action_scale * np.clip(

@@ -4,7 +4,9 @@ a disturber trained by attack_disturber.py and its privileged-observation normal
 
 Both are plain `.npz` archives (loaded with allow_pickle=False) holding an ELU MLP's Dense
 layers under flax's names (`...['Dense_0']['kernel']`, ...), the normaliser's mean and
-variance, and a JSON `__meta__` entry. The forward pass here is a few lines of jnp (NumPy
+variance, and a JSON `__meta__` entry. A policy file may also hold a velocity estimator
+(`estimator[...]`, an ELU MLP): its output, from the normalised observation, is appended to
+that observation before the actor's first layer. The forward pass here is a few lines of jnp (NumPy
 works too), so evaluation, attacks and export need no flax module definitions.
 """
 
@@ -31,17 +33,19 @@ class PolicyFileError(Exception):
 
 @dataclasses.dataclass(frozen=True)
 class MLPFile:
-    """An MLP read from a file: layers [(kernel (in, out), bias (out,)), ...], ELU between."""
+    """An MLP read from a file: layers [(kernel (in, out), bias (out,)), ...], ELU between;
+    for a policy with a velocity estimator, the estimator's layers, run first."""
 
     layers: tuple
     log_std: np.ndarray  # (out,) the Gaussian's state-independent log std
     obs_mean: np.ndarray  # (in,) normaliser
     obs_var: np.ndarray  # (in,)
     meta: dict
+    estimator: tuple = ()  # its layers, or () without one
 
     @property
     def input_size(self) -> int:
-        return self.layers[0][0].shape[0]
+        return self.obs_mean.shape[0]
 
     @property
     def output_size(self) -> int:
@@ -52,16 +56,22 @@ class MLPFile:
         jax.numpy or numpy."""
         x = xp.clip((obs - self.obs_mean) / xp.sqrt(self.obs_var + 1e-8),
                     -NORMALISER_CLIP, NORMALISER_CLIP)
-        for i, (kernel, bias) in enumerate(self.layers):
-            x = x @ kernel + bias
-            if i < len(self.layers) - 1:
-                x = xp.where(x > 0, x, xp.expm1(xp.minimum(x, 0.0)))  # ELU
-        return x
+        if self.estimator:
+            x = xp.concatenate([x, _forward(self.estimator, x, xp)], axis=-1)
+        return _forward(self.layers, x, xp)
 
     def sample(self, obs, rng: jax.Array):
         """A draw from the Gaussian (jnp only)."""
         mean = self.mean(obs)
         return mean + jnp.exp(self.log_std) * jax.random.normal(rng, mean.shape)
+
+
+def _forward(layers, x, xp):
+    for i, (kernel, bias) in enumerate(layers):
+        x = x @ kernel + bias
+        if i < len(layers) - 1:
+            x = xp.where(x > 0, x, xp.expm1(xp.minimum(x, 0.0)))  # ELU
+    return x
 
 
 def _read(path: str, what: str) -> dict:
@@ -157,10 +167,22 @@ def _load(path: str, prefix: str, mean_key: str, var_key: str, what: str) -> MLP
     arrays = _read(path, what)
     meta = _meta(arrays, path, what)
     layers = _mlp(arrays, prefix, path, what)
+    estimator = ()
+    if prefix == "actor" and any(key.startswith("estimator") for key in arrays):
+        estimator = _mlp(arrays, "estimator", path, "velocity estimator")
     mlp = MLPFile(layers, _numeric(arrays, f"{prefix}['params']['log_std']", path, 1),
-                  _numeric(arrays, mean_key, path, 1), _numeric(arrays, var_key, path, 1), meta)
-    for name, value, side, size in ((mean_key, mlp.obs_mean, "input", mlp.input_size),
-                                    (var_key, mlp.obs_var, "input", mlp.input_size),
+                  _numeric(arrays, mean_key, path, 1), _numeric(arrays, var_key, path, 1), meta,
+                  estimator)
+    network_input = layers[0][0].shape[0]
+    if estimator:
+        network_input = estimator[0][0].shape[0]
+        estimate_size = estimator[-1][0].shape[1]
+        if layers[0][0].shape[0] != network_input + estimate_size:
+            raise PolicyFileError(
+                f"{path}: the {what} network reads {layers[0][0].shape[0]} inputs, not the "
+                f"{network_input} observations plus the estimator's {estimate_size} outputs")
+    for name, value, side, size in ((mean_key, mlp.obs_mean, "input", network_input),
+                                    (var_key, mlp.obs_var, "input", network_input),
                                     ("log_std", mlp.log_std, "output", mlp.output_size)):
         if value.shape != (size,):
             raise PolicyFileError(f"{path}: {name} has shape {value.shape}, the network's "

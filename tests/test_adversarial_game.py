@@ -13,6 +13,7 @@ algorithm code is copied, so each test runs on each copy):
 Everything runs on small arrays or the physics-free DelayedPushEnv: no MJX compile here.
 """
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -53,8 +54,15 @@ def zero_policy(obs_size, action_size):
                    obs_var=np.ones(obs_size, np.float32), meta={})
 
 
+def plain_actor(script) -> dict:
+    """Args for an actor without the Aliengo script's velocity estimator (the biped has none)."""
+    fields = {field.name for field in dataclasses.fields(script.Args)}
+    return {"velocity_estimator": False} if "velocity_estimator" in fields else {}
+
+
 def toy_training(script, env=None, **overrides):
     """A training script's pieces on the physics-free env: (namespace, compiled train step)."""
+    overrides = {**plain_actor(script), **overrides}  # the toy has no velocity to estimate
     args = script.validate(script.Args(**{**TOY_TRAINING, **overrides}))
     env = env or DelayedPushEnv(max_force=args.max_force)
     batched = script.BatchedEnv(env, args.num_envs)
@@ -229,9 +237,10 @@ def test_the_hinf_term_prefers_the_action_that_does_not_fall(script):
     the mean action away from falling. With a fall bootstrapping V_cost = 0, as the code did,
     the same step moves it towards falling: the test tells the two apart."""
     args = script.validate(script.Args(actor_hidden=(8,), critic_hidden=(8,), num_devices=1,
+                                       **plain_actor(script),
                                        init_action_std=1.0))
     networks = script.make_networks(args, types.SimpleNamespace(action_size=1))
-    actor, critic, cost_critic, _ = networks
+    actor, critic, cost_critic = networks.actor, networks.critic, networks.cost_critic
     B = 2048
     k = jax.random.split(jax.random.PRNGKey(0), 5)
     obs = jax.random.normal(k[0], (B, 3))
@@ -276,7 +285,7 @@ def test_the_hinf_term_prefers_the_action_that_does_not_fall(script):
 def reference_actor_critic_loss(params, batch, networks, stats, lam, args, worst):
     """Eq. 12's actor objective and the value losses, written out independently of the script:
     -(L_PPO + lambda L_Hinf) + vf (V loss + V_cost loss) - ent H."""
-    actor, critic, cost_critic, _ = networks
+    actor, critic, cost_critic = networks.actor, networks.critic, networks.cost_critic
     obs_n = jnp.clip((batch["obs"] - stats[0].mean) / jnp.sqrt(stats[0].var + 1e-8), -10, 10)
     priv_n = jnp.clip((batch["privileged_obs"] - stats[1].mean) / jnp.sqrt(stats[1].var + 1e-8),
                       -10, 10)
@@ -304,9 +313,10 @@ def reference_actor_critic_loss(params, batch, networks, stats, lam, args, worst
 @TRAINING_SCRIPTS
 def test_the_actor_critic_loss_and_its_gradient_match_the_formula(script):
     args = script.validate(script.Args(actor_hidden=(8,), critic_hidden=(8,), num_devices=1,
+                                       **plain_actor(script),
                                        cost_gamma=0.95))
     networks = script.make_networks(args, types.SimpleNamespace(action_size=2))
-    actor, critic, cost_critic, _ = networks
+    actor, critic, cost_critic = networks.actor, networks.critic, networks.cost_critic
     k = jax.random.split(jax.random.PRNGKey(2), 12)
     B = 32
     params = {"actor": actor.init(k[0], jnp.zeros((1, 6))),

@@ -447,6 +447,13 @@ def training_cases() -> dict:
     cases["biped-variant-ours-no-hinf"] = (BIPED, ["--variant", "ours-no-hinf"],
                                            "--variant: unknown variant 'ours-no-hinf'")
     cases["biped-terrain"] = (BIPED, ["--terrain", "flat"], TYRO)  # the biped has no terrains
+    cases["aliengo-estimator-hidden-0"] = (ALIENGO, ["--estimator-hidden", "0"],
+                                          "--estimator-hidden: needs one or more layer widths")
+    cases["aliengo-estimator-coef-nan"] = (ALIENGO, ["--estimator-coef", "nan"],
+                                          "--estimator-coef: must be a finite number")
+    cases["aliengo-estimator-coef--1"] = (ALIENGO, ["--estimator-coef", "-1"],
+                                         "--estimator-coef: must be >= 0")
+    cases["biped-estimator"] = (BIPED, ["--no-velocity-estimator"], TYRO)  # only the Aliengo's
     return cases
 
 

@@ -417,7 +417,40 @@ def test_reproduce_dry_run_lists_every_step():
     assert protocols == {(p, t) for p in expected
                          for t in ("flat", "rough_slope_up", "stairs_up", "discrete")}
     assert any("--protocol biped-impulse --axis both" in c for c in evaluations)
-    assert scripts.count("attack_disturber.py") == (4 if have_attack else 0)
+    # one attacker per policy at 100 N, and for the tiny budget's H-infinity gain at 25 N too
+    assert scripts.count("attack_disturber.py") == (8 if have_attack else 0)
+    gain = [c for c in evaluations if "__attacker_25N/attacker.npz" in c]
+    assert len(gain) == (1 if have_attack else 0)
+    assert all(c.count("__attacker_25N/attacker.npz") == 4 for c in gain)
     bad = subprocess.run([sys.executable, "reproduce.py", "--budget", "huge"], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error: --budget")
+
+
+def test_reproduce_gain_table_and_figure_from_evaluations(tmp_path):
+    """The empirical H-infinity gain: C / ||d|| per attacker bound (||d|| in units of the
+    training's 100 N) next to the policy's last eta, and its figure."""
+    import reproduce
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text(json.dumps({"hinf/eta": 0.5}) + "\n"
+                                       + json.dumps({"hinf/eta": 0.8}) + "\n")
+    gain_eval = {}
+    for max_force, (force, cost) in {25: (20.0, 0.3), 100: (60.0, 0.9)}.items():
+        path = tmp_path / f"attack_{max_force}.json"
+        path.write_text(json.dumps({"runs": [{"label": "ours", "aggregate": {
+            "mean_force_N": {"mean": force, "ci95": 1.0},
+            "mean_cost": {"mean": cost, "ci95": 0.05}}}]}))
+        gain_eval[max_force] = str(path)
+    where = {"eval": {}, "gain": {25: {}, 100: {}}, "gain_eval": gain_eval,
+             "aliengo": {"ours": str(run / "policy.npz")}}
+    points = reproduce.gain_points(where)
+    assert [p["max_force"] for p in points["ours"]] == [25, 100]
+    assert [p["eta"] for p in points["ours"]] == [0.8, 0.8]
+    args = reproduce.Args(budget="tiny", terrains=("flat",))
+    table = reproduce.summary_table(args, where)
+    assert "| ours | 25 | 20.0 ± 1.0 | 0.300 ± 0.050 | 1.500 | 0.800 |" in table
+    assert "| ours | 100 | 60.0 ± 1.0 | 0.900 ± 0.050 | 1.500 | 0.800 |" in table
+    figures = reproduce.build_figures(args, where, str(tmp_path))
+    assert figures == [str(tmp_path / "fig_gain.png")] and os.path.getsize(figures[0]) > 1000
