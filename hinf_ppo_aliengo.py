@@ -268,6 +268,10 @@ class ValueFunction(nn.Module):
         return MLP(self.hidden, 1)(obs)[..., 0]
 
 
+ESTIMATE_SIZE = 3  # the estimator's output: base-frame linear velocity x OBS_SCALES["lin_vel"]
+LIN_VEL = aliengo.privileged_slice("lin_vel")  # its target in the privileged observation
+
+
 class Networks(NamedTuple):
     actor: GaussianPolicy  # pi(a|s), on the actor observation (and the velocity estimate)
     critic: ValueFunction  # V(s), on the privileged observation
@@ -281,11 +285,8 @@ def make_networks(args: Args, env: AliengoEnv) -> Networks:
                     critic=ValueFunction(args.critic_hidden),
                     cost_critic=ValueFunction(args.critic_hidden),
                     disturber=GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std),
-                    estimator=MLP(args.estimator_hidden, 3) if args.velocity_estimator else None)
-
-
-ESTIMATE_SIZE = 3  # the estimator's output: base-frame linear velocity x OBS_SCALES["lin_vel"]
-LIN_VEL = aliengo.privileged_slice("lin_vel")  # its target in the privileged observation
+                    estimator=(MLP(args.estimator_hidden, ESTIMATE_SIZE)
+                               if args.velocity_estimator else None))
 
 
 def actor_input(networks: Networks, params: dict, obs_norm):
@@ -1101,6 +1102,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
         "control_dt": env.dt, "normaliser_clip": 10.0,
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
         "velocity_estimator": args.velocity_estimator,
+        "estimator_hidden": list(args.estimator_hidden) if args.velocity_estimator else None,
     }
     run_utils.write_npz(path, arrays, meta)
 

@@ -454,3 +454,21 @@ def test_reproduce_gain_table_and_figure_from_evaluations(tmp_path):
     assert "| ours | 100 | 60.0 ± 1.0 | 0.900 ± 0.050 | 1.500 | 0.800 |" in table
     figures = reproduce.build_figures(args, where, str(tmp_path))
     assert figures == [str(tmp_path / "fig_gain.png")] and os.path.getsize(figures[0]) > 1000
+
+
+def test_reproduce_resumes_a_stopped_training_step(tmp_path, monkeypatch):
+    """A training step whose run left a checkpoint (stopped before its last iteration) is
+    resumed from it; other steps are not."""
+    import reproduce
+
+    monkeypatch.setattr(reproduce, "REPO", str(tmp_path))
+    steps, _ = reproduce.plan(reproduce.Args(budget="tiny", terrains=("flat",)))
+    train = next(s for s in steps if s.name == "train aliengo ours")
+    assert reproduce.resumable(train) is None
+    checkpoint = tmp_path / os.path.dirname(train.output) / "checkpoint.npz"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"")
+    assert reproduce.resumable(train) == os.path.join(os.path.dirname(train.output),
+                                                      "checkpoint.npz")
+    evaluation = next(s for s in steps if s.name.startswith("evaluate"))
+    assert reproduce.resumable(evaluation) is None

@@ -33,6 +33,9 @@ class Args:
     """also draw each metric against iterations, one panel per key, to this PNG"""
     smooth: int = 10
     """--plot: moving average over this many iterations"""
+    x: str = "iteration"
+    """--plot: the horizontal axis, iteration | env_steps (millions) | wall_min (minutes since
+    the start, the sum of charts/iteration_s, compile included)"""
 
 
 def old_name(key: str) -> str:
@@ -53,26 +56,35 @@ def read_log(run: str) -> list[dict]:
         return [json.loads(line) for line in f]
 
 
-def block_means(log: list[dict], keys, block: int) -> list[tuple[str, list]]:
-    rows = []
+def wall_minutes(log: list[dict]) -> np.ndarray:
+    """Minutes from the start of the run to the end of each iteration (0 where a log has no
+    iteration times)."""
+    return np.cumsum([value_of(r, "charts/iteration_s") or 0.0 for r in log]) / 60.0
+
+
+def block_means(log: list[dict], keys, block: int) -> list[tuple[str, float, float, list]]:
+    """(iterations, env steps (M) and wall minutes at the block's end, the keys' means)."""
+    rows, wall = [], wall_minutes(log)
     for start in range(0, len(log), block):
         chunk = log[start:start + block]
         values = []
         for key in keys:
             found = [value_of(r, key) for r in chunk if value_of(r, key) is not None]
             values.append(float(np.mean(found)) if found else None)
-        rows.append((f"{chunk[0]['iteration']}-{chunk[-1]['iteration']}", values))
+        rows.append((f"{chunk[0]['iteration']}-{chunk[-1]['iteration']}",
+                     chunk[-1].get("env_steps", 0) / 1e6, float(wall[start + len(chunk) - 1]),
+                     values))
     return rows
 
 
 def table(args: Args) -> str:
-    lines = ["| run | iterations | " + " | ".join(args.keys) + " |",
-             "| --- | --- |" + " ---: |" * len(args.keys)]
+    lines = ["| run | iterations | env steps (M) | wall (min) | " + " | ".join(args.keys) + " |",
+             "| --- | --- | ---: | ---: |" + " ---: |" * len(args.keys)]
     for run in args.runs:
-        for span, values in block_means(read_log(run), args.keys, args.block):
+        for span, steps, wall, values in block_means(read_log(run), args.keys, args.block):
             cells = ["-" if v is None else f"{v:.3f}" for v in values]
-            lines.append(f"| {os.path.basename(os.path.normpath(run))} | {span} | "
-                         + " | ".join(cells) + " |")
+            lines.append(f"| {os.path.basename(os.path.normpath(run))} | {span} | {steps:.2f} | "
+                         f"{wall:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -87,8 +99,11 @@ def plot(args: Args) -> None:
     fig, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.0 * rows), squeeze=False)
     for index, run in enumerate(args.runs):  # one colour per run in every panel
         log = read_log(run)
+        horizontal = {"iteration": [r["iteration"] for r in log],
+                      "env_steps": [r.get("env_steps", 0) / 1e6 for r in log],
+                      "wall_min": wall_minutes(log)}[args.x]
         for ax, key in zip(axes.flat, args.keys):
-            points = [(r["iteration"], value_of(r, key)) for r in log
+            points = [(h, value_of(r, key)) for h, r in zip(horizontal, log)
                       if value_of(r, key) is not None]
             if not points:
                 continue
@@ -97,7 +112,8 @@ def plot(args: Args) -> None:
             y = np.convolve(y, np.ones(k) / k, mode="valid")
             ax.plot(x[k - 1:], y, color=f"C{index % 10}", label=os.path.basename(os.path.normpath(run)))
             ax.set_title(key, fontsize=10)
-            ax.set_xlabel("iteration", fontsize=8)
+            ax.set_xlabel({"iteration": "iteration", "env_steps": "env steps (M)",
+                           "wall_min": "wall time (min)"}[args.x], fontsize=8)
     for ax in axes.flat[len(args.keys):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
@@ -108,6 +124,8 @@ def plot(args: Args) -> None:
 
 if __name__ == "__main__":
     cli_args = tyro.cli(Args)
+    if cli_args.x not in ("iteration", "env_steps", "wall_min"):
+        sys.exit(f"error: --x: choose iteration, env_steps or wall_min, got {cli_args.x!r}")
     print(table(cli_args))
     if cli_args.plot:
         plot(cli_args)

@@ -1,0 +1,24 @@
+"""tools/summarise_runs.py: block means, and the env steps and wall time each block ends at."""
+
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                "tools"))
+import summarise_runs  # noqa: E402
+
+
+def test_blocks_report_env_steps_wall_time_and_means(tmp_path):
+    run = tmp_path / "run_a"
+    run.mkdir()
+    records = [{"iteration": i, "env_steps": 1000 * i, "charts/iteration_s": 30.0,
+                "charts/task_reward": float(i), "charts/fall_fraction": None if i == 2 else 0.5}
+               for i in range(1, 5)]
+    records[0]["charts/iteration_s"] = 90.0  # the compile
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    rows = summarise_runs.block_means(summarise_runs.read_log(str(run)),
+                                      ("charts/task_reward", "charts/fall_fraction"), 2)
+    assert rows == [("1-2", 0.002, 2.0, [1.5, 0.5]), ("3-4", 0.004, 3.0, [3.5, 0.5])]
+    args = summarise_runs.Args(runs=(str(run),), keys=("charts/task_reward",), block=2)
+    assert "| run_a | 3-4 | 0.00 | 3.0 | 3.500 |" in summarise_runs.table(args)
