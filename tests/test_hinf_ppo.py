@@ -200,7 +200,7 @@ def test_eta_moves_towards_cost_over_force_and_skips_without_force():
 
 def tiny_loss_inputs(hinf):
     args = hp.Args(actor_hidden=(8,), critic_hidden=(8,), hinf_loss=hinf, num_envs=4,
-                   num_minibatches=1)
+                   num_minibatches=1, velocity_estimator=False)  # (its loss: its own tests)
     env_sizes = {"state": 6, "privileged_state": 5}
 
     class Env:  # just what make_networks reads
