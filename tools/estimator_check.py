@@ -1,0 +1,83 @@
+"""How well a policy's velocity estimator tracks the true base velocity on the policy's own
+trajectories: the Aliengo on flat ground at a fixed command, Table 3 randomisation on, one
+episode per seed. Prints the mean true and estimated forward velocity over the second half of
+the episodes, and the estimate's bias and RMS error, per component (m/s, base frame).
+
+    python tools/estimator_check.py docs/walking_cpu/policy.npz --command-vx 1.0 --seeds 32
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+
+import tyro
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@dataclasses.dataclass
+class Args:
+    policy: tyro.conf.Positional[str]
+    """a policy.npz with a velocity estimator (hinf_ppo_aliengo.py)"""
+    command_vx: float = 1.0
+    """commanded forward velocity, m/s"""
+    seeds: int = 32
+    """episodes, one per seed"""
+    seconds: float = 20.0
+    """episode length, s (the robot is not reset at a fall: steps after one are left out)"""
+    out: str = ""
+    """also write the figures as JSON here"""
+
+
+def main(args: Args) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from envs import AliengoConfig, AliengoEnv, aliengo, legged
+    from envs.policy import NORMALISER_CLIP, _forward, load_policy
+
+    policy = load_policy(args.policy)
+    if not policy.estimator:
+        sys.exit(f"error: {args.policy} has no velocity estimator")
+    env = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(args.command_vx, 0.0, 0.0)))
+    lin_vel = aliengo.privileged_slice("lin_vel")
+    steps = int(round(args.seconds / env.dt))
+
+    def episode(key):
+        def step(carry, _):
+            state, fallen = carry
+            obs = state.obs["state"]
+            x = jnp.clip((obs - policy.obs_mean) / jnp.sqrt(policy.obs_var + 1e-8),
+                         -NORMALISER_CLIP, NORMALISER_CLIP)
+            estimate = _forward(policy.estimator, x, jnp) / legged.OBS_SCALES["lin_vel"]
+            true = state.obs["privileged_state"][lin_vel] / legged.OBS_SCALES["lin_vel"]
+            state = env.step(state, policy.mean(obs))
+            fallen = fallen | (state.info["fell"] > 0)
+            return (state, fallen), (true, estimate, fallen)
+
+        return jax.lax.scan(step, (env.reset(key), jnp.array(False)), None, length=steps)[1]
+
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(0), s))(
+        jnp.arange(args.seeds))
+    true, estimate, fallen = jax.device_get(jax.jit(jax.vmap(episode))(keys))
+    keep = ~fallen[:, steps // 2:]  # (seeds, T/2): the second half, standing
+    true, estimate = true[:, steps // 2:][keep], estimate[:, steps // 2:][keep]  # (n, 3)
+    error = estimate - true
+    result = {"policy": args.policy, "command_vx": args.command_vx, "seeds": args.seeds,
+              "samples": int(keep.sum()), "true_mean": true.mean(0).tolist(),
+              "estimate_mean": estimate.mean(0).tolist(), "bias": error.mean(0).tolist(),
+              "rms_error": np.sqrt((error ** 2).mean(0)).tolist(),
+              "vx_slope": float(np.polyfit(true[:, 0], estimate[:, 0], 1)[0])}
+    print(json.dumps(result, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
