@@ -143,6 +143,10 @@ class Args:
     """hidden layers of the velocity estimator (ELU)"""
     estimator_coef: float = 1.0
     """weight of the estimator's mean squared error in the loss"""
+    estimator_sees_command: bool = True
+    """the estimator reads the whole observation, commands included. With the command in its
+    input the estimate learned to follow the command, not the speed (docs/walking_cpu/):
+    --no-estimator-sees-command zeroes each frame's command entries in its input"""
 
     # --- disturber and H-infinity
     variant: Optional[str] = None
@@ -278,6 +282,7 @@ class Networks(NamedTuple):
     cost_critic: ValueFunction  # V_cost(s), in units of worst_cost_to_go
     disturber: GaussianPolicy  # d(s), a force in units of max force
     estimator: Optional[MLP]  # base linear velocity from the actor observation, or None
+    estimator_mask: Optional[np.ndarray] = None  # (obs,) 0 at the entries it may not read
 
 
 def make_networks(args: Args, env: AliengoEnv) -> Networks:
@@ -286,7 +291,17 @@ def make_networks(args: Args, env: AliengoEnv) -> Networks:
                     cost_critic=ValueFunction(args.critic_hidden),
                     disturber=GaussianPolicy(args.critic_hidden, 3, args.disturber_init_std),
                     estimator=(MLP(args.estimator_hidden, ESTIMATE_SIZE)
-                               if args.velocity_estimator else None))
+                               if args.velocity_estimator else None),
+                    estimator_mask=(None if args.estimator_sees_command else
+                                    command_mask(env.observation_size["state"][0])))
+
+
+def command_mask(obs_size: int) -> np.ndarray:
+    """(obs_size,) 1, and 0 at the command entries (the first 3) of every stacked frame."""
+    mask = np.ones(obs_size, np.float32)
+    for start in range(0, obs_size, legged.PROPRIO_SIZE):
+        mask[start:start + 3] = 0.0
+    return mask
 
 
 def actor_input(networks: Networks, params: dict, obs_norm):
@@ -295,7 +310,9 @@ def actor_input(networks: Networks, params: dict, obs_norm):
     the true velocity, as HIMLoco's does, not from the policy's objective."""
     if networks.estimator is None:
         return obs_norm, None
-    velocity = networks.estimator.apply(params["estimator"], obs_norm)  # (..., 3)
+    mask = networks.estimator_mask
+    estimator_obs = obs_norm if mask is None else obs_norm * mask
+    velocity = networks.estimator.apply(params["estimator"], estimator_obs)  # (..., 3)
     return jnp.concatenate([obs_norm, jax.lax.stop_gradient(velocity)], axis=-1), velocity
 
 
@@ -1089,8 +1106,11 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
     params, obs_stats = run_utils.to_host((train_state.params, train_state.obs_stats))
     arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(params["actor"]).items()}
     if "estimator" in params:  # the file's reader runs it first (envs/policy.py)
-        arrays.update({f"estimator{k}": v for k, v in
-                       run_utils.flatten_with_names(params["estimator"]).items()})
+        estimator = run_utils.flatten_with_names(params["estimator"])
+        if not args.estimator_sees_command:  # the masked inputs' weights to 0: readers need no mask
+            first = "['params']['Dense_0']['kernel']"
+            estimator[first] = estimator[first] * command_mask(estimator[first].shape[0])[:, None]
+        arrays.update({f"estimator{k}": v for k, v in estimator.items()})
     arrays["obs_mean"] = np.asarray(obs_stats.mean)
     arrays["obs_var"] = np.asarray(obs_stats.var)
     meta = {
@@ -1103,6 +1123,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
         "velocity_estimator": args.velocity_estimator,
         "estimator_hidden": list(args.estimator_hidden) if args.velocity_estimator else None,
+        "estimator_sees_command": args.estimator_sees_command,
     }
     run_utils.write_npz(path, arrays, meta)
 

@@ -163,3 +163,35 @@ def test_an_estimator_that_does_not_feed_the_actor_is_refused(policy_file, tmp_p
     np.savez(bad, **arrays)
     with pytest.raises(PolicyFileError, match="plus the estimator's 5 outputs"):
         load_policy(bad)
+
+
+def test_an_estimator_blind_to_the_command_ignores_it_in_training_and_in_its_file(tmp_path):
+    """--no-estimator-sees-command: the estimate does not change with the command entries of
+    any frame, and the policy file (its first layer's weights for them zeroed) gives the
+    training script's actions without knowing the mask."""
+    env = types.SimpleNamespace(observation_size={"state": (OBS,)}, action_size=ACTIONS,
+                                config=aliengo.AliengoConfig(), dt=0.02)
+    args = hp.validate(hp.Args(actor_hidden=(16,), critic_hidden=(16,), estimator_hidden=(32,),
+                               num_devices=1, estimator_sees_command=False))
+    networks = hp.make_networks(args, env)
+    params = init_params(networks)
+    obs = jax.random.normal(jax.random.PRNGKey(3), (B, OBS))
+    commands = np.zeros(OBS, bool)
+    for start in range(0, OBS, legged.PROPRIO_SIZE):
+        commands[start:start + 3] = True
+    other = jnp.where(commands, obs + 5.0, obs)  # new commands, all else equal
+    _, estimate = hp.actor_input(networks, params, obs)
+    _, estimate_other = hp.actor_input(networks, params, other)
+    np.testing.assert_array_equal(estimate, estimate_other)
+    seeing = hp.make_networks(hp.validate(hp.Args(**{**vars(args),
+                                                     "estimator_sees_command": True})), env)
+    assert float(jnp.max(jnp.abs(hp.actor_input(seeing, params, obs)[1]
+                                 - hp.actor_input(seeing, params, other)[1]))) > 1e-3
+    stats = hp.RunningStats.create(OBS)
+    path = str(tmp_path / "policy.npz")
+    hp.save_policy(path, types.SimpleNamespace(params=params, obs_stats=stats, iteration=1),
+                   args, env)
+    policy = load_policy(path)
+    assert policy.meta["estimator_sees_command"] is False
+    expected = networks.actor.apply(params["actor"], hp.actor_input(networks, params, obs)[0])[0]
+    np.testing.assert_allclose(np.asarray(policy.mean(obs)), np.asarray(expected), atol=1e-5)
