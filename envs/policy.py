@@ -6,8 +6,8 @@ Both are plain `.npz` archives (loaded with allow_pickle=False) holding an ELU M
 layers under flax's names (`...['Dense_0']['kernel']`, ...), the normaliser's mean and
 variance, and a JSON `__meta__` entry. A policy file may also hold a velocity estimator
 (`estimator[...]`, an ELU MLP): its output, from the normalised observation, is appended to
-that observation before the actor's first layer. The forward pass here is a few lines of jnp (NumPy
-works too), so evaluation, attacks and export need no flax module definitions.
+that observation before the actor's first layer. The forward pass here is a few lines of jnp
+(NumPy works too), so evaluation, attacks and export need no flax module definitions.
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ class MLPFile:
         x = xp.clip((obs - self.obs_mean) / xp.sqrt(self.obs_var + 1e-8),
                     -NORMALISER_CLIP, NORMALISER_CLIP)
         if self.estimator:
-            x = xp.concatenate([x, _forward(self.estimator, x, xp)], axis=-1)
-        return _forward(self.layers, x, xp)
+            x = xp.concatenate([x, mlp_forward(self.estimator, x, xp)], axis=-1)
+        return mlp_forward(self.layers, x, xp)
 
     def sample(self, obs, rng: jax.Array):
         """A draw from the Gaussian (jnp only)."""
@@ -66,7 +66,8 @@ class MLPFile:
         return mean + jnp.exp(self.log_std) * jax.random.normal(rng, mean.shape)
 
 
-def _forward(layers, x, xp):
+def mlp_forward(layers, x, xp=jnp):
+    """ELU MLP of (kernel, bias) layers, linear output."""
     for i, (kernel, bias) in enumerate(layers):
         x = x @ kernel + bias
         if i < len(layers) - 1:

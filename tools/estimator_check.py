@@ -38,7 +38,7 @@ def main(args: Args) -> dict:
     import numpy as np
 
     from envs import AliengoConfig, AliengoEnv, aliengo, legged
-    from envs.policy import NORMALISER_CLIP, _forward, load_policy
+    from envs.policy import NORMALISER_CLIP, load_policy, mlp_forward
 
     policy = load_policy(args.policy)
     if not policy.estimator:
@@ -53,7 +53,7 @@ def main(args: Args) -> dict:
             obs = state.obs["state"]
             x = jnp.clip((obs - policy.obs_mean) / jnp.sqrt(policy.obs_var + 1e-8),
                          -NORMALISER_CLIP, NORMALISER_CLIP)
-            estimate = _forward(policy.estimator, x, jnp) / legged.OBS_SCALES["lin_vel"]
+            estimate = mlp_forward(policy.estimator, x) / legged.OBS_SCALES["lin_vel"]
             true = state.obs["privileged_state"][lin_vel] / legged.OBS_SCALES["lin_vel"]
             state = env.step(state, policy.mean(obs))
             fallen = fallen | (state.info["fell"] > 0)
