@@ -7,7 +7,7 @@ continuous, sudden, attack) on every terrain (flat, rough slope, stairs, discret
 policies under the x and y impulses, and builds the paper-style figures, a summary table and a
 timing record into one folder.
 
-    python reproduce.py --budget cpu               # walking policies on this CPU (hours)
+    python reproduce.py --budget cpu               # flat ground, 512 x 24 x 700 (hours)
     python reproduce.py --budget small             # this 2-core CPU, under an hour
     python reproduce.py --budget paper             # the paper's sizes (a GPU, days)
     python reproduce.py --budget tiny              # minutes: only proves the pipeline runs
@@ -45,7 +45,8 @@ BIPED_VARIANTS = {"ours": "ours", "baseline": "baseline"}
 ALIENGO_PROTOCOLS = ("none", "continuous", "sudden", "attack")
 # The paper's figures use rough slopes, stairs and discrete height fields; flat for reference.
 TERRAINS = ("flat", "rough_slope_up", "stairs_up", "discrete")
-# Iterations of the cpu budget's training runs: where plain PPO walks (README).
+# Iterations of the cpu budget's training runs: plain PPO's run in docs/walking_cpu/ (no falls
+# at 700, but still 1.3 times its 1.0 m/s command).
 CPU_ITERATIONS = 700
 TERRAIN_TITLES = {"flat": "flat", "rough_slope_up": "rough slopes", "stairs_up": "stairs",
                   "discrete": "discrete height field"}
@@ -60,8 +61,8 @@ BUDGETS = {
               "attack": (4096, 100, 500), "seeds": 32, "episode_s": 20.0,
               "biped_episode_s": 20.0, "train_terrain": None, "attack_terrain": "curriculum",
               "terrains": TERRAINS, "gain_forces": (25, 50, 100)},
-    # Walking policies on this 2-core CPU, on flat ground: CPU_ITERATIONS of 512 x 24 steps
-    # per policy (README, "A CPU recipe that walks"), attackers of 128 x 24 x 100 steps, the
+    # This 2-core CPU, on flat ground: CPU_ITERATIONS of 512 x 24 steps per policy
+    # (docs/walking_cpu/), attackers of 128 x 24 x 100 steps, the
     # paper's evaluation (32 seeds of 20 s at 1.0 m/s). Hours per policy: run it over
     # sessions; finished steps are skipped and a stopped training resumes.
     "cpu": {"train": (512, 24, CPU_ITERATIONS), "biped_train": (512, 24, CPU_ITERATIONS),
