@@ -144,9 +144,9 @@ class Args:
     estimator_coef: float = 1.0
     """weight of the estimator's mean squared error in the loss"""
     estimator_sees_command: bool = True
-    """the estimator reads the whole observation, commands included. With the command in its
-    input the estimate learned to follow the command, not the speed (docs/walking_cpu/):
-    --no-estimator-sees-command zeroes each frame's command entries in its input"""
+    """the estimator reads the whole observation, commands included; --no-estimator-sees-command
+    zeroes each frame's command entries in its input (with the command, its estimate stays near
+    the command at 1.0 m/s; offline, without it, no better: docs/walking_cpu/)"""
 
     # --- disturber and H-infinity
     variant: Optional[str] = None
