@@ -1103,7 +1103,9 @@ def validate(args: Args) -> Args:
 def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv):
     """Policy-only file for evaluation and export: actor weights, the actor observation's
     normaliser, and what a user needs to run it (JSON in "__meta__")."""
-    params, obs_stats = run_utils.to_host((train_state.params, train_state.obs_stats))
+    params, obs_stats = run_utils.to_host((
+        {name: train_state.params[name] for name in ("actor", "estimator")
+         if name in train_state.params}, train_state.obs_stats))
     arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(params["actor"]).items()}
     if "estimator" in params:  # the file's reader runs it first (envs/policy.py)
         estimator = run_utils.flatten_with_names(params["estimator"])

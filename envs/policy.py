@@ -51,11 +51,15 @@ class MLPFile:
     def output_size(self) -> int:
         return self.layers[-1][0].shape[1]
 
+    def normalise(self, obs, xp=jnp):
+        """Raw observations (..., in) as the networks read them: normalised and clipped."""
+        return xp.clip((obs - self.obs_mean) / xp.sqrt(self.obs_var + 1e-8),
+                       -NORMALISER_CLIP, NORMALISER_CLIP)
+
     def mean(self, obs, xp=jnp):
         """Deterministic output (the Gaussian's mean) for raw observations (..., in); xp is
         jax.numpy or numpy."""
-        x = xp.clip((obs - self.obs_mean) / xp.sqrt(self.obs_var + 1e-8),
-                    -NORMALISER_CLIP, NORMALISER_CLIP)
+        x = self.normalise(obs, xp)
         if self.estimator:
             x = xp.concatenate([x, mlp_forward(self.estimator, x, xp)], axis=-1)
         return mlp_forward(self.layers, x, xp)

@@ -4,6 +4,9 @@ episode per seed. Prints the mean true and estimated forward velocity over the s
 the episodes, and the estimate's bias and RMS error, per component (m/s, base frame).
 
     python tools/estimator_check.py docs/walking_cpu/policy.npz --command-vx 1.0 --seeds 32
+
+`trajectories` (the policy's normalised observations and true velocities) also serves
+docs/walking_cpu/offline_estimator.py.
 """
 
 from __future__ import annotations
@@ -32,40 +35,49 @@ class Args:
     """also write the figures as JSON here"""
 
 
-def main(args: Args) -> dict:
+def trajectories(policy, env, num_envs: int, steps: int, seed: int = 0):
+    """One episode of `steps` per env, from env.reset with key fold_in(PRNGKey(seed), env index),
+    driven by the policy's deterministic action and not reset at a fall. Returns numpy
+    (normalised observations (N, T, obs), true base-frame velocity (N, T, 3) m/s, fallen (N, T)
+    from the step whose outcome was a fall on), each step's entries read before its action."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
-    from envs import AliengoConfig, AliengoEnv, aliengo, legged
-    from envs.policy import NORMALISER_CLIP, load_policy, mlp_forward
+    from envs import aliengo, legged
 
-    policy = load_policy(args.policy)
-    if not policy.estimator:
-        sys.exit(f"error: {args.policy} has no velocity estimator")
-    env = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(args.command_vx, 0.0, 0.0)))
     lin_vel = aliengo.privileged_slice("lin_vel")
-    steps = int(round(args.seconds / env.dt))
 
     def episode(key):
         def step(carry, _):
             state, fallen = carry
             obs = state.obs["state"]
-            x = jnp.clip((obs - policy.obs_mean) / jnp.sqrt(policy.obs_var + 1e-8),
-                         -NORMALISER_CLIP, NORMALISER_CLIP)
-            estimate = mlp_forward(policy.estimator, x) / legged.OBS_SCALES["lin_vel"]
             true = state.obs["privileged_state"][lin_vel] / legged.OBS_SCALES["lin_vel"]
             state = env.step(state, policy.mean(obs))
             fallen = fallen | (state.info["fell"] > 0)
-            return (state, fallen), (true, estimate, fallen)
+            return (state, fallen), (policy.normalise(obs), true, fallen)
 
         return jax.lax.scan(step, (env.reset(key), jnp.array(False)), None, length=steps)[1]
 
-    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(0), s))(
-        jnp.arange(args.seeds))
-    true, estimate, fallen = jax.device_get(jax.jit(jax.vmap(episode))(keys))
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(seed), s))(
+        jnp.arange(num_envs))
+    return jax.device_get(jax.jit(jax.vmap(episode))(keys))
+
+
+def main(args: Args) -> dict:
+    import numpy as np
+
+    from envs import AliengoConfig, AliengoEnv, legged
+    from envs.policy import load_policy, mlp_forward
+
+    policy = load_policy(args.policy)
+    if not policy.estimator:
+        sys.exit(f"error: {args.policy} has no velocity estimator")
+    env = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(args.command_vx, 0.0, 0.0)))
+    steps = int(round(args.seconds / env.dt))
+    obs_norm, true, fallen = trajectories(policy, env, args.seeds, steps)
     keep = ~fallen[:, steps // 2:]  # (seeds, T/2): the second half, standing
-    true, estimate = true[:, steps // 2:][keep], estimate[:, steps // 2:][keep]  # (n, 3)
+    obs_norm, true = obs_norm[:, steps // 2:][keep], true[:, steps // 2:][keep]  # (n, ...)
+    estimate = mlp_forward(policy.estimator, obs_norm, np) / legged.OBS_SCALES["lin_vel"]
     error = estimate - true
     result = {"policy": args.policy, "command_vx": args.command_vx, "seeds": args.seeds,
               "samples": int(keep.sum()), "true_mean": true.mean(0).tolist(),

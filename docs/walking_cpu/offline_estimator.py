@@ -15,29 +15,20 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(HERE)), "tools"))
 import jax, jax.numpy as jnp, numpy as np, optax
-from envs import AliengoConfig, AliengoEnv, aliengo
-from envs.policy import NORMALISER_CLIP, load_policy
+from envs import AliengoConfig, AliengoEnv
+from envs.policy import load_policy
+from estimator_check import trajectories
 import hinf_ppo_aliengo as hp
 
 policy = load_policy(os.path.join(HERE, "policy.npz"))
-LIN = aliengo.privileged_slice("lin_vel")
+
 
 def collect(env, n, steps, seed):
-    def episode(key):
-        def step(carry, _):
-            state, fallen = carry
-            obs = state.obs["state"]
-            x = jnp.clip((obs - policy.obs_mean) / jnp.sqrt(policy.obs_var + 1e-8),
-                         -NORMALISER_CLIP, NORMALISER_CLIP)
-            true = state.obs["privileged_state"][LIN] / 2.0
-            state = env.step(state, policy.mean(obs))
-            fallen = fallen | (state.info["fell"] > 0)
-            return (state, fallen), (x, true, fallen)
-        return jax.lax.scan(step, (env.reset(key), jnp.array(False)), None, length=steps)[1]
-    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(seed), s))(jnp.arange(n))
-    x, v, f = jax.device_get(jax.jit(jax.vmap(episode))(keys))
+    x, v, f = trajectories(policy, env, n, steps, seed)
     return x[:, 50:], v[:, 50:], ~f[:, 50:]  # skip the first second
+
 
 rand = AliengoEnv(AliengoConfig(terrain="flat"))
 fixed = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(1.0, 0.0, 0.0)))
