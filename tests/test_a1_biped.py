@@ -249,7 +249,8 @@ def hand_terms(env, before, after, action, last_action):
     v_heading = np.array([c * qvel[0] + s * qvel[1], -s * qvel[0] + c * qvel[1]])
     yaw_rate = (rot @ qvel[3:6])[2]
     v_f = rot[:, 0]
-    r_ori = (0.5 * np.dot(v_f, V_STAR) / np.linalg.norm(V_STAR) + 0.5) ** 2
+    v_star = np.array([c * V_STAR[0], s * V_STAR[0], V_STAR[2]])  # heading frame -> world (vy* = 0)
+    r_ori = (0.5 * np.dot(v_f, v_star) / np.linalg.norm(v_star) + 0.5) ** 2
     qd_before = np.asarray(before.pipeline_state.qvel[6:], np.float64)
     lo, hi = env.joint_range[:, 0], env.joint_range[:, 1]
     mid, half = (lo + hi) / 2, (hi - lo) / 2 * 0.9
