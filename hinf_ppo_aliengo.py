@@ -143,6 +143,10 @@ class Args:
     """hidden layers of the velocity estimator (ELU)"""
     estimator_coef: float = 1.0
     """weight of the estimator's mean squared error in the loss"""
+    estimator_learning_rate: float = 1e-3
+    """the estimator's Adam step size, fixed: the KL schedule, which sets the actor's and the
+    critics', held them at 1e-5 to 5e-5 in the CPU recipe, and an estimator trained at that
+    rate read 0.98 m/s when the robot ran 1.35 (HIMLoco gives its estimator its own 1e-3)"""
     estimator_sees_command: bool = True
     """the estimator reads the whole observation, commands included; --no-estimator-sees-command
     zeroes each frame's command entries in its input (with the command, its estimate stays near
@@ -274,6 +278,7 @@ class ValueFunction(nn.Module):
 
 ESTIMATE_SIZE = 3  # the estimator's output: base-frame linear velocity x OBS_SCALES["lin_vel"]
 LIN_VEL = aliengo.privileged_slice("lin_vel")  # its target in the privileged observation
+PRIVILEGED_SIZE = sum(size for _, size in aliengo.PRIVILEGED_LAYOUT)
 
 
 class Networks(NamedTuple):
@@ -768,6 +773,9 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
         opt_state.hyperparams["learning_rate"] = learning_rate
         updates, opt_state = optimiser.update(grads, opt_state, params)
+        if "estimator" in updates:  # Adam's step is lr x a direction that does not depend on lr
+            updates["estimator"] = jax.tree.map(
+                lambda u: u * (args.estimator_learning_rate / learning_rate), updates["estimator"])
         params = optax.apply_updates(params, updates)
         if args.disturber == "learned":
             d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
@@ -873,6 +881,14 @@ def push_and_noise(disturber_sample, log_std, max_force):
             jnp.mean(jnp.exp(log_std)) * max_force)
 
 
+def velocity_error(privileged_obs):
+    """(...,) |v_xy - v_cmd_xy|, m/s, base frame: how far the robot's speed is from its command,
+    from the noise-free frame (the command leads it) and the true velocity."""
+    v_xy = privileged_obs[..., LIN_VEL][..., :2] / legged.OBS_SCALES["lin_vel"]
+    command_xy = privileged_obs[..., :2] / legged.COMMAND_SCALE[:2]
+    return jnp.linalg.norm(v_xy - command_xy, axis=-1)
+
+
 def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
                       eta_skipped, rollout_log_std):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
@@ -895,6 +911,8 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
         "terrain_level": jnp.mean(train_state.env_state.info["terrain_level"].astype(jnp.float32)),
         "value_mean": jnp.mean(transitions.value),
     }
+    if transitions.privileged_obs.shape[-1] == PRIVILEGED_SIZE:  # not the tests' stand-in envs
+        charts["velocity_error"] = jnp.mean(velocity_error(transitions.privileged_obs))
     hinf = {
         "eta": train_state.eta,
         "lambda": train_state.lam,
@@ -1081,7 +1099,8 @@ def validate(args: Args) -> Args:
         raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
                         f"--rollout-length {args.rollout_length}")
     check_bounds(args, ("num_devices",), 0)
-    check_bounds(args, ("learning_rate", "disturber_learning_rate", "clip_coef",
+    check_bounds(args, ("learning_rate", "disturber_learning_rate", "estimator_learning_rate",
+                        "clip_coef",
                         "init_action_std", "disturber_init_std", "episode_length_s",
                         "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":

@@ -8,15 +8,29 @@ them, on this machine kind and with requirements.txt's versions:
     python -m tests.golden --write     # runs the four configurations (about 5 min on 2 cores)
 
 The record holds every logged metric except the wall-clock ones.
+
+The numbers are the host's as well as the code's: XLA compiles for the CPU it runs on (its
+vector instructions, and Eigen's matmul blocking by cache size), and float32 round-off then
+grows through contacts and training. On 2026-12-17 a host without AVX-512 ran the unchanged
+biped 5e-5 apart from the record and the 30-iteration attack 5% apart at its first iteration.
+So records are kept per host fingerprint (`host_fingerprint`), and a test compares with the
+record of its own host. A host without one compares with the record of unknown origin (the
+one CI matched before fingerprints), where that holds the run, and otherwise skips the
+comparison with a warning saying how to record one. `--write` replaces this host's record and
+drops the re-recorded runs from every other host's record unless `--keep-other-hosts` (for a
+re-record that changes no numbers, such as a new host's first).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import platform
 import sys
 import tempfile
+import warnings
 
 GOLDEN_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data",
                            "golden_metrics.json")
@@ -32,15 +46,48 @@ def read_log(run_name: str) -> list[dict]:
         return [json.loads(line) for line in f]
 
 
-def load(name: str) -> list[dict]:
+def host_fingerprint() -> str:
+    """What decides this host's float32 results: its instruction-set extensions, cache size,
+    core count and architecture (a short hash of them)."""
+    flags, cache = [], ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "flags" and not flags:
+                    flags = sorted(x for x in value.split()
+                                   if x.startswith(("avx", "sse", "fma", "f16c", "amx", "bmi")))
+                elif key.strip() == "cache size" and not cache:
+                    cache = value.strip()
+    except OSError:  # not Linux
+        flags = [platform.processor()]
+    text = json.dumps([platform.machine(), os.cpu_count(), cache, flags])
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def read_records() -> list[dict]:
+    """[{"host": fingerprint or None (unknown origin), "recorded_at_commit", "runs"}, ...]"""
     with open(GOLDEN_PATH) as f:
-        return json.load(f)["runs"][name]
+        return json.load(f)["records"]
+
+
+def load(name: str) -> list[dict] | None:
+    """This host's record of run `name`, else the unknown host's, else None."""
+    records = {r["host"]: r["runs"] for r in read_records()}
+    for host in (host_fingerprint(), None):
+        if name in records.get(host, {}):
+            return records[host][name]
+    return None
 
 
 def assert_matches(name: str, log: list[dict], rel: float = 1e-5, abs_: float = 1e-7):
     """log (the metrics.jsonl records of a fresh run) equals the recorded run `name`, key for
     key, to float32 round-off (XLA may fuse a reordered program differently)."""
     expected, got = load(name), comparable(log)
+    if expected is None:
+        warnings.warn(f"no golden record of {name} for this host ({host_fingerprint()}): "
+                      "`python -m tests.golden --write` records one")
+        return
     assert len(got) == len(expected), (name, len(got), len(expected))
     for i, (e, g) in enumerate(zip(expected, got)):
         assert set(g) == set(e), (name, i, sorted(set(g) ^ set(e)))
@@ -77,15 +124,33 @@ def record() -> dict:
     return runs
 
 
+def write(runs: dict, commit: str, keep_other_hosts: bool) -> list[dict]:
+    """The records with this host's replaced by `runs`; the other hosts' lose these runs
+    (recorded before a change of the numbers) unless keep_other_hosts."""
+    host = host_fingerprint()
+    records = read_records() if os.path.exists(GOLDEN_PATH) else []
+    kept = []
+    for record in records:
+        if record["host"] == host:
+            continue
+        if not keep_other_hosts:
+            record = {**record, "runs": {k: v for k, v in record["runs"].items() if k not in runs}}
+        if record["runs"]:
+            kept.append(record)
+    return kept + [{"host": host, "recorded_at_commit": commit, "runs": runs}]
+
+
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
-        sys.exit("usage: python -m tests.golden --write")
+    if sys.argv[1:] not in (["--write"], ["--write", "--keep-other-hosts"]):
+        sys.exit("usage: python -m tests.golden --write [--keep-other-hosts]")
     import subprocess
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
     runs = record()
+    records = write(runs, commit, keep_other_hosts="--keep-other-hosts" in sys.argv)
     os.makedirs(os.path.dirname(GOLDEN_PATH), exist_ok=True)
     with open(GOLDEN_PATH, "w") as f:
-        json.dump({"recorded_at_commit": commit, "runs": runs}, f, indent=1)
-    print(f"wrote {GOLDEN_PATH}: " + ", ".join(f"{k} ({len(v)} records)" for k, v in runs.items()))
+        json.dump({"records": records}, f, indent=1)
+    print(f"wrote {GOLDEN_PATH} for host {host_fingerprint()}: "
+          + ", ".join(f"{k} ({len(v)} records)" for k, v in runs.items()))

@@ -453,6 +453,8 @@ def training_cases() -> dict:
                                           "--estimator-coef: must be a finite number")
     cases["aliengo-estimator-coef--1"] = (ALIENGO, ["--estimator-coef", "-1"],
                                          "--estimator-coef: must be >= 0")
+    cases["aliengo-estimator-learning-rate-0"] = (ALIENGO, ["--estimator-learning-rate", "0"],
+                                                  "--estimator-learning-rate: must be > 0")
     cases["biped-estimator"] = (BIPED, ["--no-velocity-estimator"], TYRO)  # only the Aliengo's
     return cases
 

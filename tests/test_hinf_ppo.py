@@ -426,3 +426,15 @@ def test_sigterm_saves_a_checkpoint_before_exit(workdir):
     assert "checkpoint saved" in output
     with np.load(os.path.join("runs", "sigterm", "checkpoint.npz"), allow_pickle=False) as data:
         assert 1 <= int(data[".iteration"]) < 1000
+
+
+def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
+    """charts/velocity_error from the privileged frame: command (1.0, 0) against a true base
+    velocity of (1.3, 0.4, 0.1) m/s is |(0.3, 0.4)| = 0.5 m/s, whatever the observation scales."""
+    from envs import aliengo, legged
+    privileged = np.zeros((2, 260), np.float32)
+    privileged[:, :3] = np.array([1.0, 0.0, 0.5]) * legged.COMMAND_SCALE
+    privileged[:, aliengo.privileged_slice("lin_vel")] = (
+        np.array([1.3, 0.4, 0.1]) * legged.OBS_SCALES["lin_vel"])
+    privileged[1, aliengo.privileged_slice("lin_vel")] = 0.0  # standing still: 1.0 m/s short
+    np.testing.assert_allclose(hp.velocity_error(jnp.asarray(privileged)), [0.5, 1.0], rtol=1e-6)

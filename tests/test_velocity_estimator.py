@@ -195,3 +195,32 @@ def test_an_estimator_blind_to_the_command_ignores_it_in_training_and_in_its_fil
     assert policy.meta["estimator_sees_command"] is False
     expected = networks.actor.apply(params["actor"], hp.actor_input(networks, params, obs)[0])[0]
     np.testing.assert_allclose(np.asarray(policy.mean(obs)), np.asarray(expected), atol=1e-5)
+
+
+def test_the_estimator_steps_at_its_own_learning_rate():
+    """The KL schedule sets the actor's and critics' Adam step; the estimator's stays at
+    --estimator-learning-rate. Adam's first step moves every parameter with a gradient by the
+    step size (m / sqrt(v) = g / |g|), so one update shows each network's rate."""
+    T, N = 4, 16
+    args, networks = small_networks(num_envs=N, rollout_length=T, num_minibatches=1,
+                                    update_epochs=1, learning_rate=1e-4, desired_kl=0.0,
+                                    estimator_learning_rate=3e-3)  # no schedule: 1e-4 stays
+    params = init_params(networks)
+    optimiser = hp.make_optimiser()(learning_rate=args.learning_rate)
+    train_state = hp.TrainState(
+        params=params, opt_state=optimiser.init(params), disturber_params={},
+        disturber_opt_state=(), obs_stats=STATS[0], privileged_stats=STATS[1],
+        eta=jnp.float32(1.0), lam=jnp.float32(0.0), learning_rate=jnp.float32(1e-4),
+        env_state=None, episode_return=None, episode_length=None, iteration=jnp.int32(0),
+        rng=jax.random.PRNGKey(0))
+    batch = jax.tree.map(lambda x: x.reshape((T, N) + x.shape[1:]), batch_of())
+    batch.pop("action_log_std")  # update() adds pi_old's
+    new_state, _ = hp.update(args, networks, (optimiser, optimiser), train_state, batch)
+
+    def largest_step(name):
+        return max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
+            jax.tree.leaves(new_state.params[name]), jax.tree.leaves(params[name])))
+
+    assert largest_step("estimator") == pytest.approx(3e-3, rel=1e-3)
+    assert largest_step("actor") == pytest.approx(1e-4, rel=1e-3)
+    assert largest_step("critic") == pytest.approx(1e-4, rel=1e-3)
