@@ -33,11 +33,14 @@ class Args:
     """episode length, s (the robot is not reset at a fall: steps after one are left out)"""
     out: str = ""
     """also write the figures as JSON here"""
+    sample_actions: bool = False
+    """drive the robot with draws from the policy's Gaussian, as in training, not its mean"""
 
 
-def trajectories(policy, env, num_envs: int, steps: int, seed: int = 0):
+def trajectories(policy, env, num_envs: int, steps: int, seed: int = 0, sample: bool = False):
     """One episode of `steps` per env, from env.reset with key fold_in(PRNGKey(seed), env index),
-    driven by the policy's deterministic action and not reset at a fall. Returns numpy
+    driven by the policy's deterministic action (or, with sample, draws from its Gaussian with
+    keys of their own) and not reset at a fall. Returns numpy
     (normalised observations (N, T, obs), true base-frame velocity (N, T, 3) m/s, fallen (N, T)
     from the step whose outcome was a fall on), each step's entries read before its action."""
     import jax
@@ -49,14 +52,16 @@ def trajectories(policy, env, num_envs: int, steps: int, seed: int = 0):
 
     def episode(key):
         def step(carry, _):
-            state, fallen = carry
+            state, fallen, action_key = carry
             obs = state.obs["state"]
             true = state.obs["privileged_state"][lin_vel] / legged.OBS_SCALES["lin_vel"]
-            state = env.step(state, policy.mean(obs))
+            action_key, draw = jax.random.split(action_key)
+            state = env.step(state, policy.sample(obs, draw) if sample else policy.mean(obs))
             fallen = fallen | (state.info["fell"] > 0)
-            return (state, fallen), (policy.normalise(obs), true, fallen)
+            return (state, fallen, action_key), (policy.normalise(obs), true, fallen)
 
-        return jax.lax.scan(step, (env.reset(key), jnp.array(False)), None, length=steps)[1]
+        start = (env.reset(key), jnp.array(False), jax.random.fold_in(key, 1))
+        return jax.lax.scan(step, start, None, length=steps)[1]
 
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(seed), s))(
         jnp.arange(num_envs))
@@ -74,12 +79,14 @@ def main(args: Args) -> dict:
         sys.exit(f"error: {args.policy} has no velocity estimator")
     env = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(args.command_vx, 0.0, 0.0)))
     steps = int(round(args.seconds / env.dt))
-    obs_norm, true, fallen = trajectories(policy, env, args.seeds, steps)
+    obs_norm, true, fallen = trajectories(policy, env, args.seeds, steps,
+                                          sample=args.sample_actions)
     keep = ~fallen[:, steps // 2:]  # (seeds, T/2): the second half, standing
     obs_norm, true = obs_norm[:, steps // 2:][keep], true[:, steps // 2:][keep]  # (n, ...)
     estimate = mlp_forward(policy.estimator, obs_norm, np) / legged.OBS_SCALES["lin_vel"]
     error = estimate - true
     result = {"policy": args.policy, "command_vx": args.command_vx, "seeds": args.seeds,
+              "sample_actions": args.sample_actions,
               "samples": int(keep.sum()), "true_mean": true.mean(0).tolist(),
               "estimate_mean": estimate.mean(0).tolist(), "bias": error.mean(0).tolist(),
               "rms_error": np.sqrt((error ** 2).mean(0)).tolist(),
