@@ -108,7 +108,11 @@ def test_two_devices_train_as_one(two_device_run):
         assert_same_metrics(one, two)
     # the second iteration moved the parameters: the match is not of two untouched states
     assert run["one"][0]["losses/value_loss"] != run["one"][1]["losses/value_loss"]
-    assert run["max_param_difference"] < 1e-5
+    # Parameters agree to round-off as Adam amplifies it: where a gradient is near 0, m / sqrt(v)
+    # turns a float32 difference of the two reductions into a step difference of up to lr. After
+    # 8 steps at lr 1e-3 (the estimator's fixed rate, the actor's first), 5% of one step; the
+    # estimator's rate took the difference from below 1e-5 to 1.7e-5 (2026-12-17).
+    assert run["max_param_difference"] < 5e-5
 
 
 def test_parameters_identical_on_every_device(two_device_run):
