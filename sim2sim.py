@@ -243,9 +243,12 @@ class AliengoWatch:
 
 @functools.lru_cache(maxsize=None)
 def _biped_env() -> a1_biped.A1BipedEnv:
-    """The evaluation's biped env (falls do not end the episode), for its functions."""
-    return a1_biped.A1BipedEnv(a1_biped.A1BipedConfig(
-        randomise=False, obs_noise=0.0, terminate_on_fall=False))
+    """The evaluation's biped env (falls do not end the episode), for its functions. Built
+    eagerly even when first called inside biped_bookkeeping's trace: the cached env must hold
+    arrays, not that trace's tracers, or any retrace fails with UnexpectedTracerError."""
+    with jax.ensure_compile_time_eval():
+        return a1_biped.A1BipedEnv(a1_biped.A1BipedConfig(
+            randomise=False, obs_noise=0.0, terminate_on_fall=False))
 
 
 @jax.jit

@@ -177,3 +177,17 @@ def test_missing_export_is_one_clear_line(tmp_path):
     result = subprocess.run([sys.executable, os.path.join(REPO, "sim2sim.py"), str(tmp_path)],
                             capture_output=True, text=True, timeout=120, cwd=REPO)
     assert result.returncode == 2 and result.stderr.startswith("error: no policy.npz")
+
+
+def test_biped_bookkeeping_survives_a_retrace():
+    """The cached env behind biped_bookkeeping is built eagerly: built inside the first trace,
+    it held that trace's tracers and the next trace (after jax.clear_caches(), or new shapes)
+    raised UnexpectedTracerError."""
+    ngeom = sim2sim._biped_env().mj_model.ngeom
+    sim2sim._biped_env.cache_clear()  # the first build happens inside the trace, as in a run
+    args = (jnp.zeros(19).at[2].set(0.3).at[3].set(1.0), jnp.zeros(18), jnp.zeros((ngeom, 3)),
+            jnp.zeros(9), jnp.zeros(3), jnp.array(0.0), jnp.array(False))
+    first = sim2sim.biped_bookkeeping(*args)
+    jax.clear_caches()
+    second = sim2sim.biped_bookkeeping(*args)
+    assert float(first["r_ori"]) == float(second["r_ori"])
