@@ -23,11 +23,10 @@ import sys
 import numpy as np
 import tyro
 
-def fail(message: str):
-    """A user's mistake: one line on stderr, exit code 2, as the repo's scripts do."""
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
-
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+sys.path.insert(0, REPO)
+import run_utils  # noqa: E402
+from run_utils import UserError  # noqa: E402
 
 LOG_STD = ".params['actor']['params']['log_std']"
 
@@ -44,19 +43,20 @@ class Args:
 
 def main(args: Args) -> str:
     if not args.std > 0:
-        fail(f"--std must be positive, got {args.std}")
+        raise UserError(f"--std must be positive, got {args.std}")
     if not os.path.isfile(args.checkpoint):
-        fail(f"{args.checkpoint}: no such file")
+        raise UserError(f"{args.checkpoint}: no such file")
+    run_utils.check_run_name(args.run_name)
     run_dir = os.path.join("runs", args.run_name)
     if os.path.exists(run_dir):
-        fail(f"{run_dir} exists; choose another --run-name")
+        raise UserError(f"{run_dir} exists; choose another --run-name")
     try:
         with np.load(args.checkpoint, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
     except (OSError, ValueError) as error:
-        fail(f"{args.checkpoint}: not a readable .npz ({error})")
+        raise UserError(f"{args.checkpoint}: not a readable .npz ({error})") from None
     if LOG_STD not in arrays or "__args__" not in arrays:
-        fail(f"{args.checkpoint}: not a hinf_ppo_aliengo.py checkpoint")
+        raise UserError(f"{args.checkpoint}: not a hinf_ppo_aliengo.py checkpoint")
     source_dir = os.path.dirname(os.path.abspath(args.checkpoint))
     print(f"action std before: {np.round(np.exp(arrays[LOG_STD]), 3).tolist()}")
     arrays[LOG_STD] = np.full_like(arrays[LOG_STD], math.log(args.std))
@@ -76,5 +76,4 @@ def main(args: Args) -> str:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
-    sys.exit(0)
+    sys.exit(run_utils.run_cli(main, Args))
