@@ -131,6 +131,14 @@ class Args:
     action scale 0.5 and Kp 40 that saturates a motor nearly every step, Table 2's torque-limit
     term then zeroes every clipped reward, and nothing is learned (measured: reward 0.0 for
     60 iterations at 64 envs)"""
+    final_action_std: Optional[float] = None
+    """bound the actor's std falls to: the std stays learned but is capped by a bound that falls
+    log-linearly from --init-action-std to this over --action-std-schedule. None: no bound.
+    On the CPU recipe the learned std only fell 0.5 -> 0.41 in 500 iterations and the policy's
+    mean action overshot its command (1.50 m/s at 1.0); at 0.2 it tracked (docs/walking_cpu/)"""
+    action_std_schedule: Optional[tuple[int, int]] = None
+    """(first, last) iteration of the bound's fall; no bound before first, --final-action-std
+    from last on. Default (50%, 70%) of --iterations at the run's start (kept on --resume)"""
     actor_hidden: tuple[int, ...] = (512, 256, 128)
     """hidden layers of the actor (ELU)"""
     critic_hidden: tuple[int, ...] = (512, 256, 128)
@@ -321,6 +329,21 @@ def actor_input(networks: Networks, params: dict, obs_norm):
     return jnp.concatenate([obs_norm, jax.lax.stop_gradient(velocity)], axis=-1), velocity
 
 
+def action_log_std_cap(args: Args, iteration):
+    """log of the bound on the actor's std at this iteration, inf without --final-action-std:
+    none before the schedule's first iteration, then log-linear from --init-action-std to
+    --final-action-std at its last. The std stays a learned parameter under the bound; where
+    the bound binds, no gradient reaches it, and the rollout (pi_old), the loss and the policy
+    file all use the bounded std."""
+    if args.final_action_std is None:
+        return jnp.inf
+    first, last = args.action_std_schedule
+    progress = jnp.clip((iteration - first) / max(last - first, 1), 0.0, 1.0)
+    log_cap = ((1.0 - progress) * math.log(args.init_action_std)
+               + progress * math.log(args.final_action_std))
+    return jnp.where(iteration < first, jnp.inf, log_cap)
+
+
 def gaussian_log_prob(x, mean, log_std):
     return jnp.sum(-0.5 * jnp.square((x - mean) / jnp.exp(log_std)) - log_std
                    - 0.5 * math.log(2 * math.pi), axis=-1)
@@ -494,6 +517,7 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
             env_state.obs["privileged_state"])
         mean, log_std = networks.actor.apply(params["actor"],
                                              actor_input(networks, params, obs_norm)[0])
+        log_std = jnp.minimum(log_std, action_log_std_cap(args, train_state.iteration))
         action = mean + jnp.exp(log_std) * jax.random.normal(k_action, mean.shape)
         force, d_sample, d_log_prob = disturbance_force(
             args, networks.disturber, train_state.disturber_params, privileged_obs_norm,
@@ -662,15 +686,16 @@ def clipped_value_loss(value, old_value, target, clip_coef):
     return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
 
 
-def actor_critic_loss(params, batch, networks: Networks, stats, lam, args):
+def actor_critic_loss(params, batch, networks: Networks, stats, lam, args, log_std_cap=jnp.inf):
     """-(L_PPO_actor + lambda L_Hinf) + value losses - entropy bonus, on one minibatch
     (Eq. 12: pi = argmax L_PPO_actor(pi) + lambda L_Hinf(pi)). stats: (obs_stats,
-    privileged_stats)."""
+    privileged_stats); log_std_cap: action_log_std_cap of the rollout's iteration."""
     obs_stats, privileged_stats = stats
     obs_norm = obs_stats.normalise(batch["obs"])
     privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
     actor_obs, velocity = actor_input(networks, params, obs_norm)
     mean, log_std = networks.actor.apply(params["actor"], actor_obs)
+    log_std = jnp.minimum(log_std, log_std_cap)
     log_prob = gaussian_log_prob(batch["action"], mean, log_std)
     ratio = jnp.exp(log_prob - batch["log_prob"])
     ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
@@ -758,16 +783,20 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
     step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
     disturber. Returns (train state with the new networks, the losses' means)."""
     optimiser, disturber_optimiser = optimisers
-    # the actor's log std is state-independent: pi_old's is the parameter before the update
-    batch = {**batch, "action_log_std": jnp.broadcast_to(
-        train_state.params["actor"]["params"]["log_std"], batch["action"].shape)}
+    # the actor's log std is state-independent: pi_old's is the parameter before the update,
+    # under the bound of the rollout's iteration
+    log_std_cap = action_log_std_cap(args, train_state.iteration)
+    rollout_action_log_std = jnp.minimum(train_state.params["actor"]["params"]["log_std"],
+                                         log_std_cap)
+    batch = {**batch, "action_log_std": jnp.broadcast_to(rollout_action_log_std,
+                                                         batch["action"].shape)}
     stats = (train_state.obs_stats, train_state.privileged_stats)
     steps_per_minibatch = args.rollout_length // args.num_minibatches
 
     def minibatch_step(carry, minibatch):
         params, opt_state, d_params, d_opt_state, learning_rate = carry
         grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
-            params, minibatch, networks, stats, train_state.lam, args)
+            params, minibatch, networks, stats, train_state.lam, args, log_std_cap)
         grads, grad_norms = clip_each_network(grads, args.max_grad_norm)
         metrics.update({f"grad_norm_{name}": norm for name, norm in grad_norms.items()})
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
@@ -1095,14 +1124,23 @@ def validate(args: Args) -> Args:
     check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
                         "num_minibatches", "log_every", "save_every",
                         "force_curriculum_iterations"), 1)
+    if args.final_action_std is not None:
+        if args.action_std_schedule is None:  # fixed now, so that --resume keeps it
+            args.action_std_schedule = (args.iterations // 2, args.iterations * 7 // 10)
+        first, last = args.action_std_schedule
+        if not 0 <= first <= last:
+            raise UserError(f"--action-std-schedule: needs 0 <= first <= last, got {first} {last}")
+    elif args.action_std_schedule is not None:
+        raise UserError("--action-std-schedule: sets when the bound of --final-action-std "
+                        "falls; give --final-action-std too")
     if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
         raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
                         f"--rollout-length {args.rollout_length}")
     check_bounds(args, ("num_devices",), 0)
     check_bounds(args, ("learning_rate", "disturber_learning_rate", "estimator_learning_rate",
                         "clip_coef",
-                        "init_action_std", "disturber_init_std", "episode_length_s",
-                        "max_grad_norm"), 0.0, low_open=True)
+                        "init_action_std", "final_action_std", "disturber_init_std",
+                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":
         try:
             import warp  # noqa: F401
@@ -1126,6 +1164,9 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
         {name: train_state.params[name] for name in ("actor", "estimator")
          if name in train_state.params}, train_state.obs_stats))
     arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(params["actor"]).items()}
+    log_std = "actor['params']['log_std']"  # bounded as the next rollout would bound it
+    arrays[log_std] = np.minimum(arrays[log_std], np.float32(
+        action_log_std_cap(args, int(train_state.iteration))))
     if "estimator" in params:  # the file's reader runs it first (envs/policy.py)
         estimator = run_utils.flatten_with_names(params["estimator"])
         if not args.estimator_sees_command:  # the masked inputs' weights to 0: readers need no mask

@@ -3,12 +3,24 @@ env with a delayed push."""
 
 import types
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from brax.envs.base import State
 
 from envs import AliengoEnv, disturbance
+
+
+def fresh_main(main, args):
+    """main(args), a training or attack script's, with JAX's in-memory caches cleared first.
+    A second trace of the same program in one process lowers to a different module (JAX reuses
+    the inner functions it traced before), so the persistent cache (.jax_cache/) misses and it
+    recompiles; traced from cleared caches it lowers as in a fresh process, and every repeat of
+    a configuration (a resume, a rerun, a subprocess) loads the first one's compile. Measured
+    on this 2-core CPU: a tiny `ours` run's repeat took 47 s this way, 134 s without."""
+    jax.clear_caches()
+    return main(args)
 
 
 def with_info(state, **updates):

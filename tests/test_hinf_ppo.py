@@ -22,7 +22,7 @@ import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 import run_utils
 from tests import golden
-from tests.helpers import gae_reference
+from tests.helpers import fresh_main, gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -302,26 +302,26 @@ def check_variant_run(name):
 def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdir):
     """The other variants: test_hinf_ppo_variants.py. Same seed, same metrics: a run stopped
     at 2 and resumed to 3 logs exactly what an uninterrupted 3-iteration run logs."""
-    hp.main(tiny("ours", **VARIANT_FLAGS["ours"]))
+    fresh_main(hp.main, tiny("ours", **VARIANT_FLAGS["ours"]))
     checkpoint = check_variant_run("ours")
     with open(os.path.join("runs", "ours", "args.json")) as f:
         started_with = f.read()
     # a setting the checkpoint's run cannot honour is refused, not silently ignored
     with pytest.raises(hp.UserError, match="--num-envs 16 differs from the checkpoint's 8"):
         hp.main(hp.Args(resume=checkpoint, iterations=3, num_envs=16))
-    hp.main(hp.Args(resume=checkpoint, iterations=3))
+    fresh_main(hp.main, hp.Args(resume=checkpoint, iterations=3))
     with open(os.path.join("runs", "ours", "args.json")) as f:
         assert f.read() == started_with  # the run's record of how it started is kept
     resumed = read_log("ours")
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
 
-    hp.main(tiny("straight", iterations=3, variant="ours"))
+    fresh_main(hp.main, tiny("straight", iterations=3, variant="ours"))
     straight = read_log("straight")
     assert [comparable(r) for r in straight] == [comparable(r) for r in resumed]
     # and as it did when recorded (tests/golden.py): refactors keep the numbers
     golden.assert_matches("aliengo_ours_flat", straight)
     other_seed = tiny("other_seed", iterations=1, variant="ours", seed=2)
-    hp.main(other_seed)
+    fresh_main(hp.main, other_seed)
     assert comparable(read_log("other_seed")[0]) != comparable(straight[0])
 
 
@@ -341,7 +341,7 @@ def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir
 
     monkeypatch.setattr(hp, "make_train_step", make_failing_train_step)
     with pytest.raises(FloatingPointError, match="iteration 2"):
-        hp.main(tiny("nan_run", iterations=3, variant="ours"))
+        fresh_main(hp.main, tiny("nan_run", iterations=3, variant="ours"))
     with np.load(os.path.join("runs", "nan_run", "checkpoint.npz"), allow_pickle=False) as data:
         assert int(data[".iteration"]) == 1
 
@@ -438,3 +438,77 @@ def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
         np.array([1.3, 0.4, 0.1]) * legged.OBS_SCALES["lin_vel"])
     privileged[1, aliengo.privileged_slice("lin_vel")] = 0.0  # standing still: 1.0 m/s short
     np.testing.assert_allclose(hp.velocity_error(jnp.asarray(privileged)), [0.5, 1.0], rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------- action noise
+
+
+def test_action_std_bound_falls_log_linearly_over_its_schedule():
+    args = hp.validate(hp.Args(final_action_std=0.2, iterations=500, init_action_std=0.5,
+                               disturber="none", hinf_loss=False))
+    assert args.action_std_schedule == (250, 350)  # the default: 50% to 70% of the run
+    bound = [float(np.exp(hp.action_log_std_cap(args, i))) for i in (0, 249, 250, 300, 350, 499)]
+    assert bound[:2] == [np.inf, np.inf]  # no bound before the schedule: the learned std
+    np.testing.assert_allclose(bound[2:], [0.5, np.sqrt(0.5 * 0.2), 0.2, 0.2], rtol=1e-6)
+    assert float(hp.action_log_std_cap(hp.validate(hp.Args()), 10**6)) == np.inf  # no flag
+
+
+def test_a_bound_on_the_action_std_bounds_rollout_loss_and_policy_file(tmp_path):
+    """With the bound below the learned std (1.0 -> 0.25 over iterations 1..3), each
+    iteration's rollout draws its actions with the bounded std and records it as pi_old's; the
+    loss uses it too (its entropy) and gives the learned parameter no gradient; the policy
+    file stores the bound."""
+    env = WalkEnv(False)
+    env.dt = 0.02  # what train_step's metrics read
+    args = hp.validate(hp.Args(num_envs=64, rollout_length=8, num_minibatches=2, update_epochs=1,
+                               actor_hidden=(8,), critic_hidden=(8,), init_action_std=1.0,
+                               final_action_std=0.25, action_std_schedule=(1, 3),
+                               disturber="none", hinf_loss=False, velocity_estimator=False,
+                               num_devices=1, iterations=4, run_name="std_bound"))
+    batched = hp.BatchedEnv(env, args.num_envs)
+    networks = hp.make_networks(args, env)
+    optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
+    ts, _ = hp.init_train_state(args, batched, networks, optimisers,
+                                run_utils.make_mesh(args.num_devices, args.num_envs))
+    rollout = jax.jit(lambda ts: hp.rollout(args, batched, networks, ts))
+    step = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))
+    for iteration, expected_std in enumerate([None, 1.0, 0.5, 0.25]):
+        learned_std = np.exp(np.asarray(ts.params["actor"]["params"]["log_std"]))
+        _, tr, _ = rollout(ts)
+        noise = np.asarray(tr.action - tr.action_mean).reshape(-1, env.action_size)
+        ts, metrics = step(ts)
+        std = learned_std if expected_std is None else np.minimum(learned_std, expected_std)
+        assert np.all(learned_std > 0.9), learned_std  # the bound, not the parameter, binds
+        np.testing.assert_allclose(noise.std(axis=0), std, rtol=0.12)  # 512 draws a dimension
+        np.testing.assert_allclose(np.asarray(tr.log_prob), np.asarray(hp.gaussian_log_prob(
+            tr.action, tr.action_mean, jnp.log(jnp.asarray(std)))), rtol=1e-5, atol=1e-5)
+        if iteration >= 2:  # bound far below the learned std: the loss's entropy is the bound's
+            entropy = 2 * (np.log(expected_std) + 0.5 * np.log(2 * np.pi * np.e))
+            assert float(metrics["losses/entropy"]) == pytest.approx(entropy, rel=1e-5)
+    assert int(ts.iteration) == 4
+
+    params, batch, networks, stats, loss_args = tiny_loss_inputs(False)  # learned std 0.5
+    grad = jax.grad(lambda p, cap: hp.actor_critic_loss(p, batch, networks, stats, 0.0,
+                                                        loss_args, cap)[0])
+    assert np.all(np.asarray(grad(params, jnp.inf)["actor"]["params"]["log_std"]) != 0)
+    assert np.all(np.asarray(grad(params, np.log(0.25))["actor"]["params"]["log_std"]) == 0)
+
+    file_env = types.SimpleNamespace(
+        observation_size=env.observation_size, action_size=env.action_size, dt=env.dt,
+        config=types.SimpleNamespace(history_length=1, action_scale=0.5))
+    path = str(tmp_path / "policy.npz")
+    hp.save_policy(path, ts, args, file_env)
+    with np.load(path, allow_pickle=False) as data:
+        np.testing.assert_allclose(np.exp(data["actor['params']['log_std']"]), 0.25, rtol=1e-6)
+
+
+def test_action_std_schedule_flags_are_checked():
+    def error(**flags):
+        with pytest.raises(run_utils.UserError) as raised:
+            hp.validate(hp.Args(disturber="none", hinf_loss=False, **flags))
+        return str(raised.value)
+
+    assert "--final-action-std" in error(action_std_schedule=(1, 2))
+    assert "--final-action-std: must be > 0" in error(final_action_std=0.0)
+    assert "first <= last" in error(final_action_std=0.2, action_std_schedule=(5, 2))
+    assert "first <= last" in error(final_action_std=0.2, action_std_schedule=(-1, 2))
