@@ -19,6 +19,7 @@ import pytest
 
 import attack_disturber as ad
 from tests import golden
+from tests.helpers import fresh_main
 from envs.policy import attacker_force, load_attacker
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -174,8 +175,8 @@ def workdir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def attack_runs(workdir):
-    ad.main(attack_args("attack", "zero_policy.npz"))
-    ad.main(attack_args("uniform", "zero_policy.npz", disturber="uniform"))
+    fresh_main(ad.main, attack_args("attack", "zero_policy.npz"))
+    fresh_main(ad.main, attack_args("uniform", "zero_policy.npz", disturber="uniform"))
     return read_log("attack"), read_log("uniform")
 
 
@@ -237,7 +238,8 @@ def test_sigterm_saves_and_the_attack_resumes(attack_runs, workdir, monkeypatch)
 
     monkeypatch.setattr(ad, "make_attack_step", make_signalling_attack_step)
     previous = signal.getsignal(signal.SIGTERM)
-    ad.main(attack_args("sigterm", "zero_policy.npz", iterations=1000, save_every=1000))
+    fresh_main(ad.main, attack_args("sigterm", "zero_policy.npz", iterations=1000,
+                                    save_every=1000))
     assert signal.getsignal(signal.SIGTERM) is previous  # the handlers are restored
     checkpoint = os.path.join("runs", "sigterm", "checkpoint.npz")
     with np.load(checkpoint, allow_pickle=False) as data:
@@ -245,7 +247,7 @@ def test_sigterm_saves_and_the_attack_resumes(attack_runs, workdir, monkeypatch)
     assert load_attacker(os.path.join("runs", "sigterm", "attacker.npz")).meta["iteration"] == 2
 
     monkeypatch.setattr(ad, "make_attack_step", real_make_attack_step)
-    ad.main(ad.Args(resume=checkpoint, iterations=3))
+    fresh_main(ad.main, ad.Args(resume=checkpoint, iterations=3))
     assert [r["iteration"] for r in read_log("sigterm")] == [1, 2, 3]
     # the resumed run continues the uninterrupted one exactly
     timing = golden.TIMING_KEYS

@@ -94,7 +94,8 @@ class WalkEnv:
         step = state.info["episode_step"] + 1.0
         new = self.state_at(x, step, state.info["terrain_level"])
         done = (step >= 3.0).astype(jnp.float32)
-        info = {**new.info, "fell": done * (x > 0.0), "cost": jnp.abs(x)}
+        info = {**new.info, "fell": done * (x > 0.0), "cost": jnp.abs(x),
+                "disturbance": state.info["disturbance"]}  # the force it was given, as logged
         return new.replace(reward=x, done=done, info=info)
 
     def curriculum_move(self, state):
@@ -264,11 +265,9 @@ def workdir(tmp_path_factory):
     os.chdir(old)
 
 
+# the Aliengo env end to end (each variant's semantics on WalkEnv: test_hinf_ppo_variants.py)
 VARIANT_FLAGS = {
     "ours": {"variant": "ours"},
-    "ours-no-hinf": {"variant": "ours-no-hinf"},
-    "ours-no-disturber": {"variant": "ours-no-disturber"},
-    "baseline": {"variant": "baseline"},
     "ours-on-the-map": {"variant": "ours", "terrain": "curriculum"},
 }
 
@@ -283,14 +282,8 @@ def check_variant_run(name):
         assert meta["iteration"] == 2 and data["obs_mean"].shape == (270,)
     log = read_log(name)
     assert [r["iteration"] for r in log] == [1, 2]
-    disturber, hinf = hp.VARIANTS[VARIANT_FLAGS[name]["variant"]]
-    forces = [r["hinf/force_N"] for r in log]
-    if disturber == "curriculum":  # bound = 100 N x iteration / 2: 0 N, then up to 50 N
-        assert forces[0] == 0.0 and 0.0 < forces[1] <= 50.0
-    else:
-        assert all(f > 1.0 for f in forces)
-    lambdas = [r["hinf/lambda"] for r in log]
-    assert (lambdas[-1] != 1.0) == hinf  # lambda moves only with the H-infinity loss
+    assert all(r["hinf/force_N"] > 1.0 for r in log)  # the learned disturber pushes
+    assert log[-1]["hinf/lambda"] != 1.0  # and lambda takes its dual steps
     levels = [r["charts/terrain_level"] for r in log]  # the mean curriculum level, logged
     if VARIANT_FLAGS[name].get("terrain") == "curriculum":
         assert all(0.0 <= level <= 9.0 for level in levels) and max(levels) > 0.0

@@ -20,6 +20,7 @@ import pytest
 
 import hinf_ppo_a1_biped as hb
 from tests import golden
+from tests.helpers import fresh_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -76,8 +77,8 @@ def test_defaults_are_the_papers_biped_settings():
 
 
 def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
-    straight = hb.main(tiny("straight", iterations=3, variant="ours"))
-    hb.main(tiny("split", iterations=2, variant="ours"))
+    straight = fresh_main(hb.main, tiny("straight", iterations=3, variant="ours"))
+    fresh_main(hb.main, tiny("split", iterations=2, variant="ours"))
 
     checkpoint = os.path.join("runs", "split", "checkpoint.npz")
     policy = os.path.join("runs", "split", "policy.npz")
@@ -105,7 +106,7 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
             assert key in record
     assert log[-1]["hinf/lambda"] != 1.0  # lambda moves with the H-infinity loss
 
-    hb.main(hb.Args(resume=checkpoint, iterations=3))
+    fresh_main(hb.main, hb.Args(resume=checkpoint, iterations=3))
     assert "resumed from" in capsys.readouterr().out
     resumed = read_log("split")
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
@@ -116,7 +117,7 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
 
 
 def test_baseline_is_a_uniform_random_disturber_without_hinf(workdir):
-    hb.main(tiny("baseline", variant="baseline"))
+    fresh_main(hb.main, tiny("baseline", variant="baseline"))
     log = read_log("baseline")
     # magnitudes uniform in [0, 50] N from the first iteration: mean 25 N (32 samples each)
     assert all(15.0 < r["hinf/force_N"] < 35.0 for r in log)
@@ -143,7 +144,7 @@ def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir
 
     monkeypatch.setattr(hb, "make_train_step", make_failing_train_step)
     with pytest.raises(FloatingPointError, match="iteration 2"):
-        hb.main(tiny("nan_run", iterations=3, variant="ours"))
+        fresh_main(hb.main, tiny("nan_run", iterations=3, variant="ours"))
     with np.load(os.path.join("runs", "nan_run", "checkpoint.npz"), allow_pickle=False) as data:
         assert int(data[".iteration"]) == 1
 
