@@ -7,7 +7,7 @@ continuous, sudden, attack) on every terrain (flat, rough slope, stairs, discret
 policies under the x and y impulses, and builds the paper-style figures, a summary table and a
 timing record into one folder.
 
-    python reproduce.py --budget cpu               # flat ground, 512 x 24 x 700 (hours)
+    python reproduce.py --budget cpu               # flat ground, 512 x 24 x 500 (hours)
     python reproduce.py --budget small             # this 2-core CPU, under an hour
     python reproduce.py --budget paper             # the paper's sizes (a GPU, days)
     python reproduce.py --budget tiny              # minutes: only proves the pipeline runs
@@ -45,13 +45,16 @@ BIPED_VARIANTS = {"ours": "ours", "baseline": "baseline"}
 ALIENGO_PROTOCOLS = ("none", "continuous", "sudden", "attack")
 # The paper's figures use rough slopes, stairs and discrete height fields; flat for reference.
 TERRAINS = ("flat", "rough_slope_up", "stairs_up", "discrete")
-# Iterations of the cpu budget's training runs: plain PPO's run in docs/walking_cpu/ (no falls
-# at 700, but still 1.3 times its 1.0 m/s command).
-CPU_ITERATIONS = 700
+# The cpu budget's Aliengo recipe (docs/walking_cpu/noise_schedule/): 500 iterations, the
+# action std bounded from 0.5 down to 0.2 over iterations 250-350 (without the bound the
+# mean action overshot its 1.0 m/s command: 1.3-1.5 m/s).
+CPU_ITERATIONS = 500
+CPU_ALIENGO_FLAGS = ("--final-action-std", "0.2")
 TERRAIN_TITLES = {"flat": "flat", "rough_slope_up": "rough slopes", "stairs_up": "stairs",
                   "discrete": "discrete height field"}
 
-# Sizes per budget. train / biped_train / attack: (num_envs, rollout_length, iterations).
+# Sizes per budget. train / biped_train / attack: (num_envs, rollout_length, iterations);
+# train_flags: more flags of the Aliengo training runs.
 # train_terrain: the Aliengo's training floor (None: the script's default, the curriculum map);
 # attack_terrain: the attackers'; terrains: the evaluation floors unless --terrains says;
 # gain_forces: the attackers' force bounds (N) of the empirical H-infinity gain (fig_gain.png).
@@ -68,7 +71,7 @@ BUDGETS = {
     "cpu": {"train": (512, 24, CPU_ITERATIONS), "biped_train": (512, 24, CPU_ITERATIONS),
             "attack": (128, 24, 100), "seeds": 32, "episode_s": 20.0, "biped_episode_s": 20.0,
             "train_terrain": "flat", "attack_terrain": "flat", "terrains": ("flat",),
-            "gain_forces": (25, 50, 100)},
+            "gain_forces": (25, 50, 100), "train_flags": CPU_ALIENGO_FLAGS},
     # A 2-core CPU in under an hour: each process compiles for about a minute, so the runs are
     # short (training: 64 x 24 x 30 = 46k env steps per policy, about 1/45000 of the paper's).
     "small": {"train": (64, 24, 30), "biped_train": (64, 24, 30), "attack": (64, 24, 20),
@@ -128,21 +131,22 @@ def plan(args: Args) -> tuple[list, dict]:
     py = sys.executable
     steps, where = [], {"aliengo": {}, "attackers": {}, "biped": {}, "eval": {}}
 
-    def train(script: str, robot: str, variant: str, sizes: tuple, floor=()) -> str:
+    def train(script: str, robot: str, variant: str, sizes: tuple, flags=()) -> str:
         envs, rollout, iterations = sizes
         name = run_name(args.budget, robot, variant)
         policy = os.path.join("runs", name, "policy.npz")
         steps.append(Step(f"train {robot} {variant}", [
             py, script, "--variant", variant, "--num-envs", str(envs),
             "--rollout-length", str(rollout), "--iterations", str(iterations),
-            "--seed", str(args.seed), "--run-name", name, *floor,
+            "--seed", str(args.seed), "--run-name", name, *flags,
             "--save-every", str(min(iterations, 50))], policy, iterations))
         return policy
 
-    floor = ("--terrain", b["train_terrain"]) if b["train_terrain"] else ()
+    aliengo_flags = (("--terrain", b["train_terrain"]) if b["train_terrain"] else ()) + b.get(
+        "train_flags", ())
     for variant in ALIENGO_VARIANTS:
         where["aliengo"][variant] = train("hinf_ppo_aliengo.py", "aliengo", variant, b["train"],
-                                          floor)
+                                          aliengo_flags)
     if not args.skip_biped:
         for variant in BIPED_VARIANTS:
             where["biped"][variant] = train("hinf_ppo_a1_biped.py", "a1_biped", variant,

@@ -422,6 +422,12 @@ def test_reproduce_dry_run_lists_every_step():
     gain = [c for c in evaluations if "__attacker_25N/attacker.npz" in c]
     assert len(gain) == (1 if have_attack else 0)
     assert all(c.count("__attacker_25N/attacker.npz") == 4 for c in gain)
+    # the cpu budget trains the Aliengo variants with its recipe's noise bound, the biped without
+    cpu = subprocess.run([sys.executable, "reproduce.py", "--budget", "cpu", "--dry-run"],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    training = [c for c in cpu.stdout.splitlines() if c.startswith("python hinf_ppo")]
+    assert cpu.returncode == 0 and len(training) == 6, cpu.stdout + cpu.stderr
+    assert all(("--final-action-std 0.2" in c) == ("aliengo" in c.split()[1]) for c in training)
     bad = subprocess.run([sys.executable, "reproduce.py", "--budget", "huge"], cwd=REPO,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error: --budget")

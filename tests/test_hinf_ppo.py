@@ -436,6 +436,18 @@ def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
 # ------------------------------------------------------------------------------- action noise
 
 
+def walk_training(args):
+    """(batched env, networks, optimisers, initial state) of a one-device run on WalkEnv."""
+    env = WalkEnv(False)
+    env.dt = 0.02  # what train_step's metrics read
+    batched = hp.BatchedEnv(env, args.num_envs)
+    networks = hp.make_networks(args, env)
+    optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
+    ts, _ = hp.init_train_state(args, batched, networks, optimisers,
+                                run_utils.make_mesh(args.num_devices, args.num_envs))
+    return batched, networks, optimisers, ts
+
+
 def test_action_std_bound_falls_log_linearly_over_its_schedule():
     args = hp.validate(hp.Args(final_action_std=0.2, iterations=500, init_action_std=0.5,
                                disturber="none", hinf_loss=False))
@@ -451,18 +463,13 @@ def test_a_bound_on_the_action_std_bounds_rollout_loss_and_policy_file(tmp_path)
     iteration's rollout draws its actions with the bounded std and records it as pi_old's; the
     loss uses it too (its entropy) and gives the learned parameter no gradient; the policy
     file stores the bound."""
-    env = WalkEnv(False)
-    env.dt = 0.02  # what train_step's metrics read
     args = hp.validate(hp.Args(num_envs=64, rollout_length=8, num_minibatches=2, update_epochs=1,
                                actor_hidden=(8,), critic_hidden=(8,), init_action_std=1.0,
                                final_action_std=0.25, action_std_schedule=(1, 3),
                                disturber="none", hinf_loss=False, velocity_estimator=False,
                                num_devices=1, iterations=4, run_name="std_bound"))
-    batched = hp.BatchedEnv(env, args.num_envs)
-    networks = hp.make_networks(args, env)
-    optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
-    ts, _ = hp.init_train_state(args, batched, networks, optimisers,
-                                run_utils.make_mesh(args.num_devices, args.num_envs))
+    batched, networks, optimisers, ts = walk_training(args)
+    env = batched.env
     rollout = jax.jit(lambda ts: hp.rollout(args, batched, networks, ts))
     step = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))
     for iteration, expected_std in enumerate([None, 1.0, 0.5, 0.25]):

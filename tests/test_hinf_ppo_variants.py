@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 import hinf_ppo_aliengo as hp
-import run_utils
 from tests import golden
 from tests.helpers import fresh_main
-from tests.test_hinf_ppo import (VARIANT_FLAGS, WalkEnv, check_variant_run, tiny,  # noqa: F401
-                                 workdir)
+from tests.test_hinf_ppo import (VARIANT_FLAGS, check_variant_run, tiny,  # noqa: F401
+                                 walk_training, workdir)
 
 
 @pytest.mark.parametrize("variant", list(hp.VARIANTS))
@@ -22,19 +21,13 @@ def test_each_variant_pushes_and_moves_lambda_as_the_paper_says(variant):
     curriculum's bound is 0 N in the first iteration and 50 N (100 N x 1 / 2) in the second;
     lambda takes its dual step only with the H-infinity loss, and V_cost is trained only where
     the H-infinity term or the learned disturber uses it."""
-    env = WalkEnv(False)
-    env.dt = 0.02  # what train_step's metrics read
     args = hp.validate(hp.Args(variant=variant, iterations=2, num_envs=16, rollout_length=4,
                                num_minibatches=2, update_epochs=2, actor_hidden=(8,),
                                critic_hidden=(8,), velocity_estimator=False, num_devices=1,
                                run_name="variant"))
     disturber, hinf = hp.VARIANTS[variant]
     assert (args.disturber, args.hinf_loss) == (disturber, hinf)
-    batched = hp.BatchedEnv(env, args.num_envs)
-    networks = hp.make_networks(args, env)
-    optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
-    ts, _ = hp.init_train_state(args, batched, networks, optimisers,
-                                run_utils.make_mesh(args.num_devices, args.num_envs))
+    batched, networks, optimisers, ts = walk_training(args)
     disturber_start = jax.device_get(ts.disturber_params)
     step = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))
     log = []
