@@ -135,7 +135,8 @@ class Args:
     """bound the actor's std falls to: the std stays learned but is capped by a bound that falls
     log-linearly from --init-action-std to this over --action-std-schedule. None: no bound.
     On the CPU recipe the learned std only fell 0.5 -> 0.41 in 500 iterations and the policy's
-    mean action overshot its command (1.50 m/s at 1.0); at 0.2 it tracked (docs/walking_cpu/)"""
+    mean action overshot its command (1.50 m/s at 1.0); bounded to 0.2 from iteration 350 on,
+    1.13-1.20 at iterations 450-500 (docs/walking_cpu/noise_schedule/)"""
     action_std_schedule: Optional[tuple[int, int]] = None
     """(first, last) iteration of the bound's fall; no bound before first, --final-action-std
     from last on. Default (50%, 70%) of --iterations at the run's start (kept on --resume)"""
