@@ -20,7 +20,21 @@ robot collapse (elliptic cones do not, but cost 2.5x here). The env therefore se
 episode to max(1, (1 + mu^2) 2 mu^2 / 4), which keeps the rows as stiff as at mu = 1 for every
 mu >= 1, and leaves MuJoCo's default (impratio 1) below.
 
-Restitution: MuJoCo has no restitution coefficient; a soft contact is a damped spring. The
+How a coefficient acts (a reading; docs/paper-readings.md): the paper trains in Isaac Gym,
+where all environments share one terrain, so legged_gym-style code randomises "ground"
+friction and restitution per episode on the robot's own collision shapes. The terrain keeps
+legged_gym's friction 1.0 and restitution 0, and PhysX combines the two shapes' coefficients
+by their average. The floor here therefore gets the average of the sampled coefficient and
+that terrain value (`combined_with_terrain`): friction 0.6 to 1.875, restitution (the bounce)
+0 to 0.5. Taken at face value, a restitution near 1 made the floor a trampoline: with a
+walking policy at a 1.0 m/s command, the robots with restitutions of 0.75-1 ran 2.03 m/s on
+average (up to 2.78), those below 0.5 1.04, and across 64 randomised robots the
+restitution's correlation with the speed was 0.82, the other parameters' at most 0.28
+(docs/walking_cpu/restitution/). PhysX also ignores
+restitution for impacts below 0.5 m/s (legged_gym's bounce_threshold_velocity); a MuJoCo
+contact has no such threshold, so slow foot strikes here still bounce at up to 0.5.
+
+MuJoCo has no restitution coefficient; a soft contact is a damped spring. The
 floor's solref is set in MuJoCo's direct form (-stiffness, -damping) with the stiffness of the
 default timeconst (0.02 s) and damping 2 zeta / timeconst, and zeta is chosen from a table
 measured in MuJoCo itself: a foot-sized sphere (r = 0.0265 m) dropped at 1 m/s on the hfield,
@@ -101,6 +115,18 @@ def sample_params(rng: jax.Array, config: RandomisationConfig, num_joints: int) 
     }
 
 
+# legged_gym's terrain coefficients, which PhysX averages with the robot's sampled ones
+TERRAIN_FRICTION = 1.0
+TERRAIN_RESTITUTION = 0.0
+
+
+def combined_with_terrain(params: dict) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(friction, restitution) of a foot-floor contact: the average of the episode's sampled
+    coefficient (the robot's, in the paper's simulator) and the terrain's (see top)."""
+    return (0.5 * (params["friction"] + TERRAIN_FRICTION),
+            0.5 * (params["restitution"] + TERRAIN_RESTITUTION))
+
+
 def restitution_to_solref(restitution: jnp.ndarray) -> jnp.ndarray:
     """Direct-form solref (-stiffness, -damping) whose bounce has this restitution (see top)."""
     e = jnp.clip(restitution, RESTITUTION_TABLE[-1, 1], 1.0)
@@ -117,11 +143,13 @@ def pyramidal_impratio(friction: jnp.ndarray) -> jnp.ndarray:
 
 
 def apply_to_model(model, params: dict, floor_geom_id: int):
-    """The MJX model (JAX or Warp) with this episode's floor friction and restitution, and the
-    impratio that keeps that friction's pyramidal contacts stiff."""
-    friction = model.geom_friction.at[floor_geom_id, 0].set(params["friction"])
-    solref = model.geom_solref.at[floor_geom_id].set(restitution_to_solref(params["restitution"]))
-    impratio = pyramidal_impratio(params["friction"])
+    """The MJX model (JAX or Warp) whose floor has this episode's contact friction and bounce
+    (its coefficients combined with the terrain's), and the impratio that keeps that
+    friction's pyramidal contacts stiff."""
+    mu, bounce = combined_with_terrain(params)
+    friction = model.geom_friction.at[floor_geom_id, 0].set(mu)
+    solref = model.geom_solref.at[floor_geom_id].set(restitution_to_solref(bounce))
+    impratio = pyramidal_impratio(mu)
     opt = model.opt.replace(impratio=impratio)
     if model.impl.value == "warp":  # MuJoCo Warp ignores opt.impratio and reads 1 / sqrt(impratio)
         opt = opt.replace(_impl=opt._impl.replace(impratio_invsqrt=jax.lax.rsqrt(impratio)))

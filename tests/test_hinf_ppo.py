@@ -313,9 +313,25 @@ def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdi
     assert [comparable(r) for r in straight] == [comparable(r) for r in resumed]
     # and as it did when recorded (tests/golden.py): refactors keep the numbers
     golden.assert_matches("aliengo_ours_flat", straight)
-    other_seed = tiny("other_seed", iterations=1, variant="ours", seed=2)
-    fresh_main(hp.main, other_seed)
-    assert comparable(read_log("other_seed")[0]) != comparable(straight[0])
+
+
+def test_another_seed_trains_another_run():
+    """The seed reaches every draw (initial networks, env starts, actions, pushes): one
+    iteration of `ours` on WalkEnv logs other numbers with another seed, the same with the
+    same seed."""
+    def first_iteration(seed):
+        args = hp.validate(hp.Args(variant="ours", seed=seed, iterations=1, num_envs=16,
+                                   rollout_length=4, num_minibatches=2, update_epochs=1,
+                                   actor_hidden=(8,), critic_hidden=(8,),
+                                   velocity_estimator=False, num_devices=1, run_name="seed"))
+        batched, networks, optimisers, ts = walk_training(args)
+        _, metrics = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))(ts)
+        return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+    one, again, other = first_iteration(1), first_iteration(1), first_iteration(2)
+    assert one == again
+    for key in ("losses/value_loss", "losses/ppo_objective", "hinf/force_N", "charts/reward"):
+        assert one[key] != other[key], key
 
 
 def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir, monkeypatch):

@@ -4,6 +4,11 @@ on one device, within floating-point tolerance.
 XLA fixes the number of host devices when JAX starts, so the two-device check runs in a
 subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=2 (the device count
 XLA gives a CPU for testing multi-device code).
+
+The training iterations run on the physics-free WalkEnv (tests/test_hinf_ppo.py): the layout
+(state_sharding) splits every env-state leaf on its first axis whatever the env, and the
+numerics compared here are the update's. On the Aliengo the same check cost about 330 s of
+compiles; the Aliengo's own initial state is laid out over the two devices as well.
 """
 
 import json
@@ -28,11 +33,20 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 import hinf_ppo_aliengo as hp
 import run_utils
 
-def build(num_devices):
-    args = hp.validate(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
+from tests.test_hinf_ppo import WalkEnv
+
+def make_args(num_devices, **flags):
+    return hp.validate(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
                                actor_hidden=(32, 32), critic_hidden=(32, 32), terrain="flat",
-                               num_devices=num_devices, run_name="multi_device"))
-    env, batched_env, networks, optimisers = hp.make_training(args)
+                               num_devices=num_devices, run_name="multi_device", **flags))
+
+def build(num_devices):
+    args = make_args(num_devices, velocity_estimator=False)  # WalkEnv has no velocity
+    _, _, _, optimisers = hp.make_training(args)
+    env = WalkEnv(False)
+    env.dt = 0.02  # what train_step's metrics read
+    batched_env = hp.BatchedEnv(env, args.num_envs)
+    networks = hp.make_networks(args, env)
     mesh = run_utils.make_mesh(args.num_devices, args.num_envs)
     ts, sharding = hp.init_train_state(args, batched_env, networks, optimisers, mesh)
     step = hp.make_train_step(args, batched_env, networks, optimisers, sharding)
@@ -49,9 +63,17 @@ for _ in range(2):
     out["one"].append(floats(metrics))
 one_params = jax.device_get(ts.params)
 
+def rows_per_device(ts):  # of every env-state leaf
+    return sorted({tuple(sorted(s.data.shape[0] for s in leaf.addressable_shards))
+                   for leaf in jax.tree.leaves(ts.env_state)})
+
 args, ts2, _, step2 = build(2)
-out["env_rows_per_device"] = sorted(
-    s.data.shape[0] for s in ts2.env_state.obs["state"].addressable_shards)
+out["env_rows_per_device"] = rows_per_device(ts2)
+aliengo_args = make_args(2)  # the Aliengo's initial state (MJX data), estimator on
+_, aliengo_env, aliengo_networks, aliengo_optimisers = hp.make_training(aliengo_args)
+aliengo_ts, _ = hp.init_train_state(aliengo_args, aliengo_env, aliengo_networks,
+                                    aliengo_optimisers, run_utils.make_mesh(2, 8))
+out["aliengo_env_rows_per_device"] = rows_per_device(aliengo_ts)
 out["two"] = []
 for i in range(2):
     ts2, metrics = step2(ts2)
@@ -103,7 +125,9 @@ def assert_same_metrics(a: dict, b: dict):
 def test_two_devices_train_as_one(two_device_run):
     run = two_device_run
     assert run["devices"] == 2
-    assert run["env_rows_per_device"] == [4, 4]  # 8 envs split, not replicated
+    # 8 envs split, not replicated, in every leaf of the env state
+    assert run["env_rows_per_device"] == [[4, 4]]
+    assert run["aliengo_env_rows_per_device"] == [[4, 4]]
     for one, two in zip(run["one"], run["two"]):
         assert_same_metrics(one, two)
     # the second iteration moved the parameters: the match is not of two untouched states
@@ -139,24 +163,33 @@ def test_device_and_process_flags_are_checked():
 
 
 @pytest.mark.slow
-def test_two_processes_train_as_one_device(two_device_run, tmp_path):
+def test_two_processes_train_as_one_device(tmp_path):
     """Multi-host through jax.distributed, as two processes of one CPU device each on this
-    machine (gloo collectives): the same losses as one device (about a minute)."""
+    machine (gloo collectives), on the Aliengo: the same losses as one process (a few
+    minutes)."""
     env = {**os.environ, "PYTHONPATH": REPO, "TF_CPP_MIN_LOG_LEVEL": "3",
            "JAX_COMPILATION_CACHE_DIR": os.path.join(REPO, ".jax_cache")}
     env.pop("XLA_FLAGS", None)
+    script = os.path.join(REPO, "hinf_ppo_aliengo.py")
     flags = ["--num-envs", "8", "--rollout-length", "4", "--num-minibatches", "2",
              "--update-epochs", "2", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",
-             "--terrain", "flat", "--iterations", "2", "--run-name", "two_processes",
-             "--coordinator-address", "localhost:12391", "--num-processes", "2"]
-    processes = [subprocess.Popen([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"),
-                                   *flags, "--process-id", str(i)], cwd=tmp_path, env=env,
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             "--terrain", "flat", "--iterations", "2"]
+    one = subprocess.run([sys.executable, script, *flags, "--run-name", "one_process"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert one.returncode == 0, one.stderr[-3000:]
+    processes = [subprocess.Popen([sys.executable, script, *flags, "--run-name", "two_processes",
+                                   "--coordinator-address", "localhost:12391",
+                                   "--num-processes", "2", "--process-id", str(i)],
+                                  cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
                  for i in range(2)]
     outputs = [p.communicate(timeout=600)[0] for p in processes]
     assert all(p.returncode == 0 for p in processes), outputs
     assert "devices=2 processes=2" in outputs[0] and "it " not in outputs[1]  # one writer
-    with open(tmp_path / "runs" / "two_processes" / "metrics.jsonl") as f:
-        log = [json.loads(line) for line in f]
-    for one, two in zip(two_device_run["one"], log):
+    logs = {}
+    for name in ("one_process", "two_processes"):
+        with open(tmp_path / "runs" / name / "metrics.jsonl") as f:
+            logs[name] = [json.loads(line) for line in f]
+    assert len(logs["one_process"]) == len(logs["two_processes"]) == 2
+    for one, two in zip(logs["one_process"], logs["two_processes"]):
         assert_same_metrics(one, two)

@@ -69,19 +69,35 @@ def test_friction_is_applied_to_the_floor_contact(nominal):
             s = nominal.step(s, jnp.zeros(12))
         return float(np.mean(np.asarray(s.pipeline_state.geom_xpos[env.foot_geom_ids, 1]) - y0))
 
+    def coefficient(contact_friction):  # the sampled value whose contact has this friction
+        return 2.0 * contact_friction - randomisation.TERRAIN_FRICTION
+
     # 60 N > mu m g = 11 N on ice (mu 0.05); far below 444 N on rubber (mu 2)
-    slide_ice, slide_rubber = foot_slide(0.05), foot_slide(2.0)
+    slide_ice, slide_rubber = foot_slide(coefficient(0.05)), foot_slide(coefficient(2.0))
     assert slide_ice > 0.15  # m in 0.5 s
     assert slide_ice > 3 * abs(slide_rubber)
-    model = randomisation.apply_to_model(env.mjx_model, {"friction": 0.7, "restitution": 0.0},
-                                         env.floor_geom_id)
-    assert float(model.geom_friction[env.floor_geom_id, 0]) == pytest.approx(0.7)
+
+
+def test_the_floor_gets_the_average_of_the_sampled_and_the_terrain_coefficients(nominal):
+    """As PhysX combines the robot's randomised coefficients with legged_gym's terrain (friction
+    1, restitution 0): Table 3's ranges act as friction 0.6-1.875 and a bounce of 0-0.5."""
+    env = nominal.env
+    for sampled, contact in [((0.2, 0.0), (0.6, 0.0)), ((2.75, 1.0), (1.875, 0.5)),
+                             ((1.0, 0.4), (1.0, 0.2))]:
+        params = {"friction": jnp.float32(sampled[0]), "restitution": jnp.float32(sampled[1])}
+        model = randomisation.apply_to_model(env.mjx_model, params, env.floor_geom_id)
+        assert float(model.geom_friction[env.floor_geom_id, 0]) == pytest.approx(contact[0])
+        np.testing.assert_allclose(model.geom_solref[env.floor_geom_id],
+                                   randomisation.restitution_to_solref(jnp.float32(contact[1])))
+        assert float(model.opt.impratio) == pytest.approx(
+            float(randomisation.pyramidal_impratio(jnp.float32(contact[0]))))
 
 
 @pytest.mark.parametrize("friction", [0.2, 2.75])
 def test_feet_rest_on_the_floor_at_both_ends_of_the_friction_range(nominal, friction):
     """Pyramidal cones soften the normal contact with mu^2; the per-episode impratio keeps
-    the feet on the floor at mu = 2.75 (uncompensated they sink about 20 cm and it falls)."""
+    the feet on the floor at the range's top (contact friction 1.875; uncompensated, at 2.5,
+    they sank about 20 cm and it fell)."""
     env = nominal.env
     state = nominal.reset(jax.random.PRNGKey(0))
     state = with_info(state, randomisation=dict(state.info["randomisation"],

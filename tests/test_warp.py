@@ -19,7 +19,9 @@ from envs import AliengoConfig, AliengoEnv, legged, randomisation  # noqa: E402
 
 NUM_ENVS = 4
 STEPS = 10  # control steps, 0.2 s
-# Measured (4 randomised envs, frictions 0.30 / 1.43 / 1.75 / 1.36, actions 0.3 N(0, 1)):
+# Measured before the floor took the average with the terrain's coefficients (contact friction
+# = the sampled value then; 4 randomised envs, frictions 0.30 / 1.43 / 1.75 / 1.36, actions
+# 0.3 N(0, 1)):
 # warp against jax, the largest difference over the 10 steps was 1.1 mm in base height,
 # 0.055 m/s in base linear velocity and 0.59 rad/s in angular velocity (of up to 3.8 rad/s),
 # all in the env at friction 0.30, whose feet slip; the env at 1.43 agreed to 1e-6. The two
@@ -81,7 +83,8 @@ def test_warp_follows_jax_from_the_same_reset(rollouts):
 def test_randomised_impratio_reaches_warp(rollouts):
     env = rollouts["warp"][0]
     params = randomisation.nominal_params(12)
-    params["friction"] = jnp.float32(2.5)
+    # the sampled coefficient whose contact with the terrain has friction 2.5
+    params["friction"] = jnp.float32(2 * 2.5 - randomisation.TERRAIN_FRICTION)
     model = randomisation.apply_to_model(env.mjx_model, params, env.floor_geom_id)
     impratio = randomisation.pyramidal_impratio(2.5)
     assert float(impratio) > 10  # far from Warp's default of 1
