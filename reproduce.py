@@ -45,9 +45,10 @@ BIPED_VARIANTS = {"ours": "ours", "baseline": "baseline"}
 ALIENGO_PROTOCOLS = ("none", "continuous", "sudden", "attack")
 # The paper's figures use rough slopes, stairs and discrete height fields; flat for reference.
 TERRAINS = ("flat", "rough_slope_up", "stairs_up", "discrete")
-# The cpu budget's Aliengo recipe (docs/walking_cpu/noise_schedule/): 500 iterations, the
-# action std bounded from 0.5 down to 0.2 over iterations 250-350 (without the bound the
-# mean action overshot its 1.0 m/s command: 1.3-1.5 m/s).
+# The cpu budget's Aliengo recipe (docs/walking_cpu/combined_floor/, where plain PPO passes
+# the walking test from iteration 400 on): 500 iterations, the action std bounded from 0.5
+# down to 0.2 over iterations 250-350 (without the bound the mean action overshot its 1.0 m/s
+# command: 1.3-1.5 m/s, docs/walking_cpu/noise_schedule/).
 CPU_ITERATIONS = 500
 CPU_ALIENGO_FLAGS = ("--final-action-std", "0.2")
 TERRAIN_TITLES = {"flat": "flat", "rough_slope_up": "rough slopes", "stairs_up": "stairs",
