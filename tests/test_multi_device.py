@@ -42,7 +42,7 @@ def make_args(num_devices, **flags):
 
 def build(num_devices):
     args = make_args(num_devices, velocity_estimator=False)  # WalkEnv has no velocity
-    _, _, _, optimisers = hp.make_training(args)
+    _, _, _, optimisers = hp.make_training(args)  # the run's two optimisers
     env = WalkEnv(False)
     env.dt = 0.02  # what train_step's metrics read
     batched_env = hp.BatchedEnv(env, args.num_envs)
@@ -134,8 +134,8 @@ def test_two_devices_train_as_one(two_device_run):
     assert run["one"][0]["losses/value_loss"] != run["one"][1]["losses/value_loss"]
     # Parameters agree to round-off as Adam amplifies it: where a gradient is near 0, m / sqrt(v)
     # turns a float32 difference of the two reductions into a step difference of up to lr. After
-    # 8 steps at lr 1e-3 (the estimator's fixed rate, the actor's first), 5% of one step; the
-    # estimator's rate took the difference from below 1e-5 to 1.7e-5 (2026-12-17).
+    # 8 steps at lr 1e-3 (the actor's first rate), 5% of one step. On the Aliengo with the
+    # estimator at its fixed 1e-3 the difference was 1.7e-5 (2026-12-17).
     assert run["max_param_difference"] < 5e-5
 
 
