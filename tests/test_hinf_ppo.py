@@ -324,7 +324,7 @@ def test_another_seed_trains_another_run():
                                    rollout_length=4, num_minibatches=2, update_epochs=1,
                                    actor_hidden=(8,), critic_hidden=(8,),
                                    velocity_estimator=False, num_devices=1, run_name="seed"))
-        batched, networks, optimisers, ts = walk_training(args)
+        batched, networks, optimisers, ts, _ = walk_training(args)
         _, metrics = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))(ts)
         return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
@@ -453,15 +453,16 @@ def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
 
 
 def walk_training(args):
-    """(batched env, networks, optimisers, initial state) of a one-device run on WalkEnv."""
+    """(batched env, networks, optimisers, initial state, its layout) of a run on WalkEnv, on
+    args.num_devices devices."""
     env = WalkEnv(False)
     env.dt = 0.02  # what train_step's metrics read
     batched = hp.BatchedEnv(env, args.num_envs)
     networks = hp.make_networks(args, env)
     optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
-    ts, _ = hp.init_train_state(args, batched, networks, optimisers,
-                                run_utils.make_mesh(args.num_devices, args.num_envs))
-    return batched, networks, optimisers, ts
+    ts, sharding = hp.init_train_state(args, batched, networks, optimisers,
+                                       run_utils.make_mesh(args.num_devices, args.num_envs))
+    return batched, networks, optimisers, ts, sharding
 
 
 def test_action_std_bound_falls_log_linearly_over_its_schedule():
@@ -484,7 +485,7 @@ def test_a_bound_on_the_action_std_bounds_rollout_loss_and_policy_file(tmp_path)
                                final_action_std=0.25, action_std_schedule=(1, 3),
                                disturber="none", hinf_loss=False, velocity_estimator=False,
                                num_devices=1, iterations=4, run_name="std_bound"))
-    batched, networks, optimisers, ts = walk_training(args)
+    batched, networks, optimisers, ts, _ = walk_training(args)
     env = batched.env
     rollout = jax.jit(lambda ts: hp.rollout(args, batched, networks, ts))
     step = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))

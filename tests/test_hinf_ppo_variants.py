@@ -27,7 +27,7 @@ def test_each_variant_pushes_and_moves_lambda_as_the_paper_says(variant):
                                run_name="variant"))
     disturber, hinf = hp.VARIANTS[variant]
     assert (args.disturber, args.hinf_loss) == (disturber, hinf)
-    batched, networks, optimisers, ts = walk_training(args)
+    batched, networks, optimisers, ts, _ = walk_training(args)
     disturber_start = jax.device_get(ts.disturber_params)
     step = jax.jit(lambda ts: hp.train_step(args, batched, networks, optimisers, ts))
     log = []

@@ -5,9 +5,9 @@ XLA fixes the number of host devices when JAX starts, so the two-device check ru
 subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=2 (the device count
 XLA gives a CPU for testing multi-device code).
 
-The training iterations run on the physics-free WalkEnv (tests/test_hinf_ppo.py): the layout
-(state_sharding) splits every env-state leaf on its first axis whatever the env, and the
-numerics compared here are the update's. On the Aliengo the same check cost about 330 s of
+The training iterations run on the physics-free WalkEnv (tests/test_hinf_ppo.py,
+walk_training): the layout (state_sharding) splits every env-state leaf on its first axis
+whatever the env, and the numerics compared here are the update's. On the Aliengo the same check cost about 330 s of
 compiles; the Aliengo's own initial state is laid out over the two devices as well.
 """
 
@@ -33,7 +33,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 import hinf_ppo_aliengo as hp
 import run_utils
 
-from tests.test_hinf_ppo import WalkEnv
+from tests.test_hinf_ppo import walk_training
 
 def make_args(num_devices, **flags):
     return hp.validate(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
@@ -42,13 +42,7 @@ def make_args(num_devices, **flags):
 
 def build(num_devices):
     args = make_args(num_devices, velocity_estimator=False)  # WalkEnv has no velocity
-    _, _, _, optimisers = hp.make_training(args)  # the run's two optimisers
-    env = WalkEnv(False)
-    env.dt = 0.02  # what train_step's metrics read
-    batched_env = hp.BatchedEnv(env, args.num_envs)
-    networks = hp.make_networks(args, env)
-    mesh = run_utils.make_mesh(args.num_devices, args.num_envs)
-    ts, sharding = hp.init_train_state(args, batched_env, networks, optimisers, mesh)
+    batched_env, networks, optimisers, ts, sharding = walk_training(args)
     step = hp.make_train_step(args, batched_env, networks, optimisers, sharding)
     return args, ts, sharding, step
 
