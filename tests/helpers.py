@@ -10,6 +10,7 @@ import numpy as np
 from brax.envs.base import State
 
 from envs import AliengoEnv, disturbance
+from tests import golden
 
 
 def fresh_main(main, args):
@@ -138,3 +139,16 @@ def random_actor_arrays(obs_size: int, hidden: int, seed: int = 0) -> dict:
         "obs_mean": np.zeros(obs_size), "obs_var": np.ones(obs_size),
     }
     return {k: v.astype(np.float32) for k, v in arrays.items()}
+
+
+def assert_resume_matches_an_uninterrupted_run(golden_name, resumed, run_uninterrupted):
+    """resumed (a log) against the golden record of the uninterrupted run, which also shows
+    that refactors keep the numbers; without a record for this host, against the
+    uninterrupted run itself (run_uninterrupted() writes runs/straight), exactly. The record
+    saves the suite a third run of the configuration."""
+    if golden.load(golden_name) is not None:
+        golden.assert_matches(golden_name, resumed)
+        return
+    run_uninterrupted()
+    assert golden.comparable(golden.read_log("straight")) == golden.comparable(resumed)
+    golden.assert_matches(golden_name, resumed)  # warns that this host has no record

@@ -36,6 +36,23 @@ def test_reset_places_the_feet_just_above_the_ground(nominal):
     assert feet_z.min() - nominal.env.foot_radius == pytest.approx(0.005, abs=1e-4)
 
 
+def test_reset_geometry_is_native_mujocos_at_the_same_pose(randomised):
+    """The reset computes kinematics only (legged.spawn), so the geoms' poses, all a state's
+    observation reads besides qpos and qvel, must be complete: native MuJoCo's mj_forward of
+    the reset's qpos puts every geom where the reset did."""
+    import mujoco
+    env = randomised.env
+    state = randomised.reset(jax.random.PRNGKey(3))
+    data = mujoco.MjData(env.mj_model)
+    data.qpos[:] = np.asarray(state.pipeline_state.qpos)
+    mujoco.mj_forward(env.mj_model, data)
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.geom_xpos), data.geom_xpos,
+                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.geom_xmat).reshape(-1, 9),
+                               data.geom_xmat, atol=1e-5)
+    assert float(np.abs(state.pipeline_state.qvel).max()) == 0.0  # at rest
+
+
 def test_zero_action_stands_at_nominal_height_for_two_seconds(nominal):
     state = nominal.reset(jax.random.PRNGKey(0))
     heights = []

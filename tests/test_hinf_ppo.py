@@ -21,8 +21,7 @@ from envs import AliengoEnv
 import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 import run_utils
-from tests import golden
-from tests.helpers import fresh_main, gae_reference
+from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main, gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -240,7 +239,6 @@ def test_hinf_term_is_absent_with_no_hinf_loss():
 # one run below trains on the curriculum map.
 TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
             actor_hidden=(16,), critic_hidden=(16,), save_every=1, log_every=1, terrain="flat")
-TIMING_KEYS = golden.TIMING_KEYS
 
 
 def tiny(name, iterations=2, **overrides):
@@ -250,10 +248,6 @@ def tiny(name, iterations=2, **overrides):
 def read_log(run_name):
     with open(os.path.join("runs", run_name, "metrics.jsonl")) as f:
         return [json.loads(line) for line in f]
-
-
-def comparable(record):
-    return {k: v for k, v in record.items() if k not in TIMING_KEYS}
 
 
 @pytest.fixture(scope="module")
@@ -294,7 +288,9 @@ def check_variant_run(name):
 
 def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdir):
     """The other variants: test_hinf_ppo_variants.py. Same seed, same metrics: a run stopped
-    at 2 and resumed to 3 logs exactly what an uninterrupted 3-iteration run logs."""
+    at 2 and resumed to 3 logs what an uninterrupted 3-iteration run logs. That run is this
+    host's golden record (tests/golden.py, to float32 round-off); on a host without one it is
+    run here and must match exactly."""
     fresh_main(hp.main, tiny("ours", **VARIANT_FLAGS["ours"]))
     checkpoint = check_variant_run("ours")
     with open(os.path.join("runs", "ours", "args.json")) as f:
@@ -307,12 +303,9 @@ def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdi
         assert f.read() == started_with  # the run's record of how it started is kept
     resumed = read_log("ours")
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
+    assert_resume_matches_an_uninterrupted_run("aliengo_ours_flat", resumed, lambda: fresh_main(
+        hp.main, tiny("straight", iterations=3, variant="ours")))
 
-    fresh_main(hp.main, tiny("straight", iterations=3, variant="ours"))
-    straight = read_log("straight")
-    assert [comparable(r) for r in straight] == [comparable(r) for r in resumed]
-    # and as it did when recorded (tests/golden.py): refactors keep the numbers
-    golden.assert_matches("aliengo_ours_flat", straight)
 
 
 def test_another_seed_trains_another_run():

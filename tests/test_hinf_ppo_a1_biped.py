@@ -20,7 +20,7 @@ import pytest
 
 import hinf_ppo_a1_biped as hb
 from tests import golden
-from tests.helpers import fresh_main
+from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -77,8 +77,10 @@ def test_defaults_are_the_papers_biped_settings():
 
 
 def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
-    straight = fresh_main(hb.main, tiny("straight", iterations=3, variant="ours"))
-    fresh_main(hb.main, tiny("split", iterations=2, variant="ours"))
+    """A run stopped at 2 and resumed to 3 logs what an uninterrupted 3-iteration run logs:
+    this host's golden record of it, or (without one) the run itself, exactly
+    (helpers.assert_resume_matches_an_uninterrupted_run)."""
+    returned = fresh_main(hb.main, tiny("split", iterations=2, variant="ours"))
 
     checkpoint = os.path.join("runs", "split", "checkpoint.npz")
     policy = os.path.join("runs", "split", "policy.npz")
@@ -94,6 +96,7 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
 
     log = read_log("split")
     assert [r["iteration"] for r in log] == [1, 2]
+    assert comparable({"iteration": 2, **returned}) == comparable(log[-1])  # main's return
     for record in log:
         assert 0.0 <= record["charts/stood_up"] <= 1.0
         assert 0.0 <= record["charts/r_ori"] <= 1.0
@@ -110,10 +113,8 @@ def test_ours_trains_checkpoints_and_resumes_exactly(workdir, capsys):
     assert "resumed from" in capsys.readouterr().out
     resumed = read_log("split")
     assert [r["iteration"] for r in resumed] == [1, 2, 3]
-    assert [comparable(r) for r in resumed] == [comparable(r) for r in read_log("straight")]
-    assert comparable(resumed[-1]) == comparable({"iteration": 3, **straight})
-    # and as it did when recorded (tests/golden.py): refactors keep the numbers
-    golden.assert_matches("biped_ours", read_log("straight"))
+    assert_resume_matches_an_uninterrupted_run("biped_ours", resumed, lambda: fresh_main(
+        hb.main, tiny("straight", iterations=3, variant="ours")))
 
 
 def test_baseline_is_a_uniform_random_disturber_without_hinf(workdir):

@@ -20,6 +20,7 @@ import pytest
 
 import hinf_ppo_aliengo as hp
 import run_utils
+from tests import with_test_xla_flags
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -102,7 +103,8 @@ COMPARED = ("losses/value_loss", "losses/cost_value_loss", "losses/ppo_objective
 @pytest.fixture(scope="module")
 def two_device_run(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("multi_device")
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+    env = {**os.environ,
+           "XLA_FLAGS": with_test_xla_flags("--xla_force_host_platform_device_count=2"),
            "PYTHONPATH": REPO, "TF_CPP_MIN_LOG_LEVEL": "3"}
     done = subprocess.run([sys.executable, "-c", CHECK, os.path.join(REPO, ".jax_cache")],
                           cwd=workdir, env=env, capture_output=True, text=True, timeout=900)
@@ -163,7 +165,7 @@ def test_two_processes_train_as_one_device(tmp_path):
     minutes)."""
     env = {**os.environ, "PYTHONPATH": REPO, "TF_CPP_MIN_LOG_LEVEL": "3",
            "JAX_COMPILATION_CACHE_DIR": os.path.join(REPO, ".jax_cache")}
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = with_test_xla_flags()  # one device per process
     script = os.path.join(REPO, "hinf_ppo_aliengo.py")
     flags = ["--num-envs", "8", "--rollout-length", "4", "--num-minibatches", "2",
              "--update-epochs", "2", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32",

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 import export_policy
-import hinf_ppo_aliengo as hp
 import sim2sim
 from envs import A1BipedConfig, A1BipedEnv, a1_biped, aliengo
 from tests.conftest import JittedEnv
 from tests.helpers import random_actor_arrays
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+WALKER = os.path.join(REPO, "docs", "walking_cpu", "combined_floor", "policy.npz")
 
 
 def moved_to_mjdata(jitted, key: int, seed: int):
@@ -100,18 +100,11 @@ def test_full_contact_model_collides_every_robot_geom_with_the_floor(robot):
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """A policy trained for a few iterations (a real, if poor, walker) exported."""
-    folder = tmp_path_factory.mktemp("sim2sim")
-    old = os.getcwd()
-    os.chdir(folder)
-    try:
-        hp.main(hp.Args(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
-                        actor_hidden=(16,), critic_hidden=(16,), terrain="flat", iterations=2,
-                        run_name="walker", variant="ours"))
-    finally:
-        os.chdir(old)
-    export_dir = str(folder / "export")
-    export_policy.export(str(folder / "runs" / "walker" / "policy.npz"), export_dir)
+    """The committed CPU-recipe walker (plain PPO with the velocity estimator, iteration 500:
+    docs/walking_cpu/combined_floor/), exported. A real training script's file, without a
+    training run in the suite."""
+    export_dir = str(tmp_path_factory.mktemp("sim2sim") / "export")
+    export_policy.export(WALKER, export_dir)
     return export_dir
 
 
