@@ -328,6 +328,9 @@ def test_another_seed_trains_another_run():
 
 
 def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir, monkeypatch):
+    """main's loop on WalkEnv (the handling is the script's, not the env's): a non-finite
+    iteration 2 stops the run naming it, and the checkpoint stays at iteration 1."""
+    monkeypatch.setattr(hp, "make_training", walk_make_training(hp))
     real_make_train_step = hp.make_train_step
 
     def make_failing_train_step(*a):
@@ -343,7 +346,8 @@ def test_nan_stops_with_the_iteration_and_keeps_the_last_good_checkpoint(workdir
 
     monkeypatch.setattr(hp, "make_train_step", make_failing_train_step)
     with pytest.raises(FloatingPointError, match="iteration 2"):
-        fresh_main(hp.main, tiny("nan_run", iterations=3, variant="ours"))
+        fresh_main(hp.main, tiny("nan_run", iterations=3, variant="ours",
+                                 velocity_estimator=False))
     with np.load(os.path.join("runs", "nan_run", "checkpoint.npz"), allow_pickle=False) as data:
         assert int(data[".iteration"]) == 1
 
@@ -445,14 +449,24 @@ def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
 # ------------------------------------------------------------------------------- action noise
 
 
+def walk_make_training(script):
+    """A stand-in for script.make_training (a training script's): the run's env is WalkEnv,
+    both learning rates 1e-3."""
+    def make_training(args):
+        env = WalkEnv(False)
+        env.dt = 0.02  # what train_step's metrics read
+        env.config = types.SimpleNamespace(history_length=1, action_scale=0.5)  # save_policy's
+        optimisers = (script.make_optimiser()(learning_rate=1e-3),) * 2
+        return (env, script.BatchedEnv(env, args.num_envs), script.make_networks(args, env),
+                optimisers)
+
+    return make_training
+
+
 def walk_training(args):
     """(batched env, networks, optimisers, initial state, its layout) of a run on WalkEnv, on
     args.num_devices devices."""
-    env = WalkEnv(False)
-    env.dt = 0.02  # what train_step's metrics read
-    batched = hp.BatchedEnv(env, args.num_envs)
-    networks = hp.make_networks(args, env)
-    optimisers = (hp.make_optimiser()(learning_rate=1e-3),) * 2
+    _, batched, networks, optimisers = walk_make_training(hp)(args)
     ts, sharding = hp.init_train_state(args, batched, networks, optimisers,
                                        run_utils.make_mesh(args.num_devices, args.num_envs))
     return batched, networks, optimisers, ts, sharding
