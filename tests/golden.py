@@ -1,6 +1,9 @@
 """Same seed, same metrics, across refactors: the logs of four short runs, recorded once and
 compared by the end-to-end tests (test_hinf_ppo.py, test_hinf_ppo_variants.py,
-test_hinf_ppo_a1_biped.py, test_attack_disturber.py), which train these configurations anyway.
+test_hinf_ppo_a1_biped.py, test_attack_disturber.py), which train these configurations anyway;
+the two resume tests compare their resumed runs with the records instead of training an
+uninterrupted run too (tests/helpers.py). Records are made with the suite's XLA flags
+(tests/__init__.py), as `python -m tests.golden` imports that first.
 
 A change that is meant to alter the numbers (a new loss term, another RNG split) re-records
 them, on this machine kind and with requirements.txt's versions:
