@@ -307,7 +307,6 @@ def test_ours_trains_checkpoints_resumes_and_matches_an_uninterrupted_run(workdi
         hp.main, tiny("straight", iterations=3, variant="ours")))
 
 
-
 def test_another_seed_trains_another_run():
     """The seed reaches every draw (initial networks, env starts, actions, pushes): one
     iteration of `ours` on WalkEnv logs other numbers with another seed, the same with the
