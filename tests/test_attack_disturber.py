@@ -19,6 +19,7 @@ import pytest
 
 import attack_disturber as ad
 from tests import golden
+from tests.golden import read_log
 from tests.helpers import fresh_main
 from envs.policy import attacker_force, load_attacker
 
@@ -156,11 +157,6 @@ ATTACK = dict(num_envs=32, rollout_length=32, iterations=30, hidden=(32,),
 
 def attack_args(name, policy, **overrides):
     return ad.Args(**{**ATTACK, "policy": policy, "run_name": name, **overrides})
-
-
-def read_log(run_name):
-    with open(os.path.join("runs", run_name, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f]
 
 
 @pytest.fixture(scope="module")

@@ -21,6 +21,7 @@ from envs import AliengoEnv
 import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 import run_utils
+from tests.golden import read_log
 from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main, gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -243,11 +244,6 @@ TINY = dict(num_envs=8, rollout_length=4, num_minibatches=2, update_epochs=2,
 
 def tiny(name, iterations=2, **overrides):
     return hp.Args(**{**TINY, "run_name": name, "iterations": iterations, **overrides})
-
-
-def read_log(run_name):
-    with open(os.path.join("runs", run_name, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f]
 
 
 @pytest.fixture(scope="module")

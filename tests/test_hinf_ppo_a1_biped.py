@@ -20,6 +20,7 @@ import pytest
 
 import hinf_ppo_a1_biped as hb
 from tests import golden
+from tests.golden import read_log
 from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -31,11 +32,6 @@ TIMING_KEYS = golden.TIMING_KEYS
 
 def tiny(name, iterations=2, **overrides):
     return hb.Args(**{**TINY, "run_name": name, "iterations": iterations, **overrides})
-
-
-def read_log(run_name):
-    with open(os.path.join("runs", run_name, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f]
 
 
 def comparable(record):

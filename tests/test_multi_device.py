@@ -7,8 +7,9 @@ XLA gives a CPU for testing multi-device code).
 
 The training iterations run on the physics-free WalkEnv (tests/test_hinf_ppo.py,
 walk_training): the layout (state_sharding) splits every env-state leaf on its first axis
-whatever the env, and the numerics compared here are the update's. On the Aliengo the same check cost about 330 s of
-compiles; the Aliengo's own initial state is laid out over the two devices as well.
+whatever the env, and the numerics compared here are the update's. On the Aliengo the same
+check cost about 330 s of compiles; the Aliengo's own initial state is laid out over the two
+devices as well.
 """
 
 import json
