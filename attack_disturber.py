@@ -79,7 +79,8 @@ class Args:
     """write the checkpoint and attacker.npz every this many iterations (and always at the end
     and on Ctrl-C / SIGTERM)"""
     resume: Optional[str] = None
-    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used"""
+    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used (flags
+    given with it replace the checkpoint's where a resumed run may change them: --iterations)"""
 
     # --- environment
     terrain: str = "flat"
@@ -837,7 +838,8 @@ def main(args: Args) -> dict:
     if args.resume:
         attack_state = jax.tree.map(jnp.asarray,
                                     run_utils.load_checkpoint(args.resume, attack_state))
-        print(f"resumed from {args.resume} at iteration {int(attack_state.iteration)}", flush=True)
+        print(f"resumed from {args.resume} at iteration {int(attack_state.iteration)} of "
+              f"{args.iterations}", flush=True)
     attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
     frozen = policy_arrays(policy)
 

@@ -81,7 +81,8 @@ class Args:
     save_every: int = 100
     """write a checkpoint every this many iterations (and always at the end)"""
     resume: Optional[str] = None
-    """path of a checkpoint (.npz) to continue from; its run's arguments are used"""
+    """path of a checkpoint (.npz) to continue from; its run's arguments are used (flags
+    given with it replace the checkpoint's where a resumed run may change them: --iterations)"""
 
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
     num_envs: int = 4096
@@ -1101,8 +1102,8 @@ def main(args: Args) -> dict:
     if args.resume:
         train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
                                            sharding)
-        report(f"resumed from {args.resume} at iteration {int(train_state.iteration)}",
-               flush=True)
+        report(f"resumed from {args.resume} at iteration {int(train_state.iteration)} of "
+               f"{args.iterations}", flush=True)
     step = make_train_step(args, batched_env, networks, optimisers, sharding)
 
     checkpoint_path = os.path.join(run_dir, "checkpoint.npz")

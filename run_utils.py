@@ -93,11 +93,19 @@ def check_run_name(run_name: str) -> None:
 def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None) -> int:
     """Parses argv (default sys.argv[1:]) into args_type with tyro and runs main(args). A
     UserError is one stderr line and exit code 2; a FloatingPointError (the NaN stop) one line
-    and exit code 1. tyro's own parse errors keep tyro's format, with exit code 2."""
+    and exit code 1. tyro's own parse errors keep tyro's format, with exit code 2.
+
+    With --resume, argv is parsed again with the checkpoint's arguments as the defaults, so
+    that a flag not given keeps the checkpoint's value: `--resume FILE` alone continues the run
+    to its own --iterations (parsed against the script's defaults, it went on to 5000)."""
     import tyro
 
     args = tyro.cli(args_type, args=argv)
     try:
+        if getattr(args, "resume", None):
+            stored = read_checkpoint_args(args.resume, args_type)
+            args = tyro.cli(args_type, args=argv,
+                            default=dataclasses.replace(stored, resume=args.resume))
         main(args)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
