@@ -22,3 +22,20 @@ def test_blocks_report_env_steps_wall_time_and_means(tmp_path):
     assert rows == [("1-2", 0.002, 2.0, [1.5, 0.5]), ("3-4", 0.004, 3.0, [3.5, 0.5])]
     args = summarise_runs.Args(runs=(str(run),), keys=("charts/task_reward",), block=2)
     assert "| run_a | 3-4 | 0.00 | 3.0 | 3.500 |" in summarise_runs.table(args)
+
+
+def test_a_resumed_runs_repeated_iterations_count_once_as_the_resumed_run_logged_them(tmp_path):
+    """Stopped at iteration 3 after a checkpoint at 2 and resumed: iteration 3 is in the log
+    twice, and the resumed run's record (the later line) is the one that led on."""
+    run = tmp_path / "run_b"
+    run.mkdir()
+    lines = [{"iteration": i, "env_steps": 10 * i, "charts/task_reward": float(i)}
+             for i in (1, 2, 3)]
+    lines += [{"iteration": i, "env_steps": 10 * i, "charts/task_reward": 10.0 * i}
+              for i in (3, 4)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    log = summarise_runs.read_log(str(run))
+    assert [r["iteration"] for r in log] == [1, 2, 3, 4]
+    assert [r["charts/task_reward"] for r in log] == [1.0, 2.0, 30.0, 40.0]
+    rows = summarise_runs.block_means(log, ("charts/task_reward",), 2)
+    assert [(r[0], r[3]) for r in rows] == [("1-2", [1.5]), ("3-4", [35.0])]

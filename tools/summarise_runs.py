@@ -49,11 +49,17 @@ def value_of(record: dict, key: str):
 
 
 def read_log(run: str) -> list[dict]:
+    """The run's records in iteration order, one per iteration. A run stopped after its last
+    checkpoint and resumed logs the iterations after that checkpoint twice (the appended
+    lines are the resumed run's); the later record of an iteration is the one that led to
+    the final policy, so it is kept."""
     path = os.path.join(run, "metrics.jsonl")
     if not os.path.isfile(path):
         raise SystemExit(f"error: {path}: no such file")
     with open(path) as f:
-        return [json.loads(line) for line in f]
+        records = [json.loads(line) for line in f]
+    by_iteration = {record["iteration"]: record for record in records}  # the later wins
+    return [by_iteration[i] for i in sorted(by_iteration)]
 
 
 def wall_minutes(log: list[dict]) -> np.ndarray:
