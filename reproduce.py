@@ -224,6 +224,8 @@ def plan(args: Args) -> tuple[list, dict]:
 
 
 def done(step: Step) -> bool:
+    """The step's output exists; for a training step, a policy at its iterations or past them
+    (a run continued longer is not trained again)."""
     path = os.path.join(REPO, step.output)
     if not os.path.isfile(path):
         return False
@@ -233,7 +235,7 @@ def done(step: Step) -> bool:
 
     try:
         with np.load(path, allow_pickle=False) as data:
-            return json.loads(str(data["__meta__"])).get("iteration") == step.iterations
+            return json.loads(str(data["__meta__"])).get("iteration", -1) >= step.iterations
     except Exception:
         return False
 

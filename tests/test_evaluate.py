@@ -478,3 +478,18 @@ def test_reproduce_resumes_a_stopped_training_step(tmp_path, monkeypatch):
                                                       "checkpoint.npz")
     evaluation = next(s for s in steps if s.name.startswith("evaluate"))
     assert reproduce.resumable(evaluation) is None
+
+
+def test_reproduce_counts_a_policy_at_or_past_its_iterations_as_trained(tmp_path, monkeypatch):
+    import reproduce
+
+    monkeypatch.setattr(reproduce, "REPO", str(tmp_path))
+    steps, _ = reproduce.plan(reproduce.Args(budget="tiny", terrains=("flat",)))
+    train = next(s for s in steps if s.name == "train aliengo ours")
+    policy = tmp_path / train.output
+    policy.parent.mkdir(parents=True)
+    assert not reproduce.done(train)
+    for iteration, trained in ((train.iterations - 1, False), (train.iterations, True),
+                               (train.iterations + 1, True)):
+        np.savez(policy, __meta__=np.array(json.dumps({"iteration": iteration})))
+        assert reproduce.done(train) == trained, iteration
