@@ -79,8 +79,9 @@ class Args:
     """write the checkpoint and attacker.npz every this many iterations (and always at the end
     and on Ctrl-C / SIGTERM)"""
     resume: Optional[str] = None
-    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used (flags
-    given with it replace the checkpoint's where a resumed run may change them: --iterations)"""
+    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used: a flag
+    not given keeps the checkpoint's value, and only --iterations and the logging and saving
+    flags may be given another"""
 
     # --- environment
     terrain: str = "flat"

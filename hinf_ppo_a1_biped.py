@@ -81,8 +81,9 @@ class Args:
     save_every: int = 100
     """write a checkpoint every this many iterations (and always at the end)"""
     resume: Optional[str] = None
-    """path of a checkpoint (.npz) to continue from; its run's arguments are used (flags
-    given with it replace the checkpoint's where a resumed run may change them: --iterations)"""
+    """path of a checkpoint (.npz) to continue from; its run's arguments are used: a flag
+    not given keeps the checkpoint's value, and only --iterations and the logging, saving and
+    device flags may be given another"""
 
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
     num_envs: int = 4096
