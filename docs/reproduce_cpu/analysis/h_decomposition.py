@@ -69,8 +69,8 @@ def main(cli: Args) -> dict:
                      | {"pushes": np.concatenate([push, previous], -1).reshape(-1, 6)})
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}  # (rollouts T N, ...)
     fall, h, adv = d["fell"] > 0, d["h"], d["advantage"]
-    h_norm = (h - h.mean()) / h.std()  # what the actor's surrogate sees (training_batch)
-    adv_norm = (adv - adv.mean()) / adv.std()
+    h_norm = H.normalise(h)  # what the actor's surrogate sees (training_batch)
+    adv_norm = H.normalise(adv)
     some = bool(fall.any())
     # How much of the cost's temporal difference the disturber's two pushes explain linearly:
     # V_cost(s_t+1) sees d_t, which is drawn independently of the actor's action a_t
