@@ -189,6 +189,12 @@ class Args:
     advantage); dual descent keeps it in [0, lambda_max]"""
     alpha: float = 0.05
     """step size of lambda's dual gradient descent"""
+    hinf_gae_lambda: float = 0.0
+    """GAE's lambda for the cost inside the actor's H-infinity term. 0: the paper's per-step
+    h_t, whose one-step difference V_cost(s_t) - V_cost(s_t+1) carries V_cost's error at both
+    states and the push d_t that s_t+1 holds, drawn independently of the action. Above 0 (a
+    departure from the paper): the actor sees eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) -
+    A_cost (the cost's GAE), which is h_t at 0; lambda's dual step keeps the per-step h_t"""
     cost_gamma: float = 0.99
     """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
     disturber_learning_rate: float = 1e-3
@@ -608,6 +614,20 @@ def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
     return eta * force_norm - cost + cost_value - next_cost_value
 
 
+def hinf_term_gae(eta, transitions: Transition, args: Args):
+    """h_t with the cost's one-step temporal difference replaced by its GAE (--hinf-gae-lambda).
+
+    With delta_t = C_t + gamma_2 V_cost(s_t+1) - V_cost(s_t), h_t = eta ||d_t|| - (1 - gamma_2)
+    V_cost(s_t+1) - delta_t. Summing delta over the next steps, as GAE does, cancels most of
+    V_cost(s_t+1)'s error and the push noise it holds (its weight falls from 1 to
+    gamma_2 (1 - lambda)), as the reward's advantage already does. At lambda 0 it is h_t."""
+    cost_advantage, _ = gae(transitions.cost, transitions.cost_value,
+                            transitions.next_cost_value, transitions.done, args.cost_gamma,
+                            args.hinf_gae_lambda)
+    return (eta * transitions.force_norm - (1.0 - args.cost_gamma) * transitions.next_cost_value
+            - cost_advantage)
+
+
 def disturber_advantage(transitions: Transition, eta, args: Args):
     """The disturber's advantage for Eq. 8, maximise E[sum_t gamma_2^t (C_t - eta ||d_t||)]:
     GAE with gamma_2 over its reward C_t - eta ||d_t||, with V_cost as its value function (the
@@ -653,7 +673,8 @@ def training_batch(args: Args, transitions: Transition, eta):
         # constant only adds noise, as a missing baseline does) and its scale follows C,
         # V_cost and the falls' absorbing cost, so lambda * h_t could outweigh the normalised
         # PPO advantage by orders of magnitude. The dual step keeps the raw mean.
-        batch["h"] = normalise(h)
+        h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, transitions, args)
+        batch["h"] = normalise(h_actor)
     if args.disturber == "learned":
         batch.update(disturber_sample=transitions.disturber_sample,
                      disturber_log_prob=transitions.disturber_log_prob,
@@ -1118,7 +1139,7 @@ def validate(args: Args) -> Args:
     if not args.lambda_max >= args.lambda_init:
         raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
                         f"got {args.lambda_max}")
-    check_bounds(args, ("gamma", "gae_lambda", "terrain_difficulty"), 0.0, 1.0)
+    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda", "terrain_difficulty"), 0.0, 1.0)
     # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
     check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
     run_utils.check_layers(args, ("actor_hidden", "critic_hidden", "estimator_hidden"))

@@ -417,6 +417,7 @@ def training_cases() -> dict:
                 ("learning-rate", ["0"], "--learning-rate: must be > 0"),
                 ("gamma", ["-2"], "--gamma: must be in [0, 1]"),
                 ("gae-lambda", ["5"], "--gae-lambda: must be in [0, 1]"),
+                ("hinf-gae-lambda", ["-0.1"], "--hinf-gae-lambda: must be in [0, 1]"),
                 ("cost-gamma", ["1"], "--cost-gamma: must be in [0, 1)"),
                 ("episode-length-s", ["inf"], "--episode-length-s: must be a finite number"),
                 ("episode-length-s", ["0"], "--episode-length-s: must be > 0"),

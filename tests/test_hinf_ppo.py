@@ -178,6 +178,62 @@ def test_hinf_term_and_its_clipped_surrogate_by_hand():
     assert float(hp.hinf_loss(jnp.ones(2), h, 0.2)) == pytest.approx(1.05, rel=1e-6)
 
 
+def cost_transitions(script=hp, T=6, N=3, seed=0):
+    """A rollout's cost fields, (T, N) each, with an episode end; the rest is left empty."""
+    rng = np.random.default_rng(seed)
+    done = np.zeros((T, N), np.float32)
+    done[2, 0] = done[4, 1] = 1.0
+    fields = dict(cost=rng.uniform(0, 1.5, (T, N)), cost_value=rng.uniform(0, 150, (T, N)),
+                  next_cost_value=rng.uniform(0, 150, (T, N)),
+                  force_norm=rng.uniform(0, 1, (T, N)), done=done)
+    empty = {name: None for name in script.Transition._fields if name not in fields}
+    return script.Transition(**{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()}, **empty)
+
+
+@pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
+def test_hinf_term_gae_is_h_at_lambda_zero_and_sums_the_cost_differences_above(script):
+    tr, eta = cost_transitions(script), 2.0
+    args = script.Args(cost_gamma=0.99, hinf_gae_lambda=0.0)
+    h = script.hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+    np.testing.assert_allclose(script.hinf_term_gae(eta, tr, args), h, rtol=1e-5, atol=1e-4)
+    # lambda 0.9, by hand: h_t = eta ||d_t|| - (1 - g) V(s_t+1) - sum_k (g l)^k delta_t+k,
+    # the sum stopping at the episode's end
+    g, lam = 0.99, 0.9
+    c, v, v_next, d, done = (np.asarray(x, np.float64) for x in (
+        tr.cost, tr.cost_value, tr.next_cost_value, tr.force_norm, tr.done))
+    delta = c + g * v_next - v
+    expected = np.zeros_like(c)
+    T, N = c.shape
+    for n in range(N):
+        for t in range(T):
+            total, weight = 0.0, 1.0
+            for k in range(t, T):
+                total += weight * delta[k, n]
+                if done[k, n]:
+                    break
+                weight *= g * lam
+            expected[t, n] = eta * d[t, n] - (1 - g) * v_next[t, n] - total
+    got = script.hinf_term_gae(eta, tr, script.Args(cost_gamma=g, hinf_gae_lambda=lam))
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
+    assert not np.allclose(expected, h, atol=1.0)  # the sum changes it
+
+
+@pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
+def test_actor_sees_the_gae_term_while_lambda_keeps_the_per_step_h(script):
+    tr = cost_transitions(script)
+    zeros = jnp.zeros_like(tr.cost)
+    tr = tr._replace(reward=zeros, value=zeros, next_value=zeros, obs=zeros, privileged_obs=zeros,
+                     action=zeros, log_prob=zeros, action_mean=zeros)
+    base = dict(disturber="curriculum")
+    batch_0, h_0 = script.training_batch(script.Args(**base), tr, 2.0)
+    batch_g, h_g = script.training_batch(script.Args(**base, hinf_gae_lambda=0.95), tr, 2.0)
+    np.testing.assert_allclose(h_g, h_0)  # the dual step's raw h_t is unchanged
+    np.testing.assert_allclose(batch_0["h"], script.normalise(h_0), rtol=1e-5, atol=1e-5)
+    expected = script.normalise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
+    np.testing.assert_allclose(batch_g["h"], expected, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(batch_g["h"], batch_0["h"], atol=0.1)
+
+
 @pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
 def test_lambda_dual_step_stays_in_zero_to_lambda_max(script):
     assert float(script.dual_update(1.0, 0.5, 0.1, 10.0)) == pytest.approx(0.95)  # holds

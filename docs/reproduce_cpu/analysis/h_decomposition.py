@@ -3,8 +3,9 @@ hinf_ppo_aliengo.py (its policy, disturber, critics, eta and the env state it st
 stepped on as training would, without updating anything), and the per-step constraint term
 h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1) taken apart: its fall steps against the
 rest, and the rest into eta ||d_t|| and the cost's temporal difference -C_t + V_cost(s_t) -
-V_cost(s_t+1). Also the reward's GAE advantage, which the actor's PPO term sees, for scale.
-Writes JSON to --out (about 4 min on the 2-core CPU at 512 envs).
+V_cost(s_t+1). Also the reward's GAE advantage, which the actor's PPO term sees, for scale,
+and the term --hinf-gae-lambda would give the actor instead (--compare-gae-lambda). Writes
+JSON to --out (about 4 min on the 2-core CPU at 512 envs).
 
     python docs/reproduce_cpu/analysis/h_decomposition.py \\
         runs/reproduce_cpu__aliengo__ours/checkpoint.npz --out h_decomposition.json
@@ -28,6 +29,9 @@ class Args:
     """rollouts of the run's num_envs x rollout_length steps each"""
     out: str = ""
     """JSON file to write (default: print only)"""
+    compare_gae_lambda: float = 0.95
+    """also the actor's term of --hinf-gae-lambda at this value (hinf_term_gae) on the same
+    rollouts, beside the per-step h_t"""
 
 
 def main(cli: Args) -> dict:
@@ -52,8 +56,10 @@ def main(cli: Args) -> dict:
         advantage, _ = H.gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
                              args.gae_lambda)
         h = H.hinf_term(state.eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+        h_gae = H.hinf_term_gae(state.eta, tr, dataclasses.replace(
+            args, hinf_gae_lambda=cli.compare_gae_lambda))
         # the training state moves on (env and rng), the networks stay as they were
-        return state_after, {"h": h, "eta_d": state.eta * tr.force_norm,
+        return state_after, {"h": h, "h_gae": h_gae, "eta_d": state.eta * tr.force_norm,
                              "cost_td": -tr.cost + tr.cost_value - tr.next_cost_value,
                              "fell": ends.fell, "advantage": advantage,
                              "push": tr.disturber_sample}  # (T, N, 3) d_t, units of max force
@@ -94,6 +100,12 @@ def main(cli: Args) -> dict:
         "advantage_std": float(adv.std()),
         "normalised_advantage_mean_at_falls": float(adv_norm[fall].mean()) if some else None,
         "correlation_h_advantage": float(np.corrcoef(h, adv)[0, 1]),
+        "gae_term": {"hinf_gae_lambda": cli.compare_gae_lambda,
+                     "mean": float(d["h_gae"].mean()), "std": float(d["h_gae"].std()),
+                     "normalised_mean_at_falls":
+                         float(H.normalise(d["h_gae"])[fall].mean()) if some else None,
+                     "correlation_with_advantage": float(np.corrcoef(d["h_gae"], adv)[0, 1]),
+                     "correlation_with_h": float(np.corrcoef(d["h_gae"], h)[0, 1])},
     }
     print(json.dumps(result, indent=1))
     if cli.out:
