@@ -172,9 +172,9 @@ class Args:
     hinf_gae_lambda: float = 0.0
     """GAE's lambda for the cost inside the actor's H-infinity term. 0: the paper's per-step
     h_t, whose one-step difference V_cost(s_t) - V_cost(s_t+1) carries V_cost's error at both
-    states and the push d_t that s_t+1 holds, drawn independently of the action. Above 0 (a
-    departure from the paper): the actor sees eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) -
-    A_cost (the cost's GAE), which is h_t at 0; lambda's dual step keeps the per-step h_t"""
+    states (docs/reproduce_cpu/analysis/). Above 0 (a departure from the paper): the actor sees
+    eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) - A_cost (the cost's GAE), which is h_t at 0;
+    lambda's dual step keeps the per-step h_t"""
     cost_gamma: float = 0.99
     """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
     disturber_learning_rate: float = 1e-3
@@ -561,8 +561,8 @@ def hinf_term_gae(eta, transitions: Transition, args: Args):
 
     With delta_t = C_t + gamma_2 V_cost(s_t+1) - V_cost(s_t), h_t = eta ||d_t|| - (1 - gamma_2)
     V_cost(s_t+1) - delta_t. Summing delta over the next steps, as GAE does, cancels most of
-    V_cost(s_t+1)'s error and the push noise it holds (its weight falls from 1 to
-    gamma_2 (1 - lambda)), as the reward's advantage already does. At lambda 0 it is h_t."""
+    V_cost(s_t+1)'s error (its weight falls from 1 to gamma_2 (1 - lambda)), as the reward's
+    advantage already does. At lambda 0 it is h_t."""
     cost_advantage, _ = gae(transitions.cost, transitions.cost_value,
                             transitions.next_cost_value, transitions.done, args.cost_gamma,
                             args.hinf_gae_lambda)
