@@ -619,8 +619,8 @@ def hinf_term_gae(eta, transitions: Transition, args: Args):
 
     With delta_t = C_t + gamma_2 V_cost(s_t+1) - V_cost(s_t), h_t = eta ||d_t|| - (1 - gamma_2)
     V_cost(s_t+1) - delta_t. Summing delta over the next steps, as GAE does, cancels most of
-    V_cost(s_t+1)'s error (its weight falls from 1 to gamma_2 (1 - lambda)), as the reward's
-    advantage already does. At lambda 0 it is h_t."""
+    V_cost(s_t+1)'s error (its weight in the term falls from 1 to 1 - gamma_2 lambda, 0.06 at
+    0.95), as the reward's advantage already does. At lambda 0 it is h_t."""
     cost_advantage, _ = gae(transitions.cost, transitions.cost_value,
                             transitions.next_cost_value, transitions.done, args.cost_gamma,
                             args.hinf_gae_lambda)
