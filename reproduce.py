@@ -199,7 +199,7 @@ def plan(args: Args) -> tuple[list, dict]:
                               os.path.join(out, "metrics.json")))
     # The empirical H-infinity gain: each policy against its attackers of growing force bound,
     # on the first evaluation floor (the 100 N point is the attack protocol's evaluation there).
-    where["gain_eval"] = {}
+    where["gain_eval"], where["gain_terrain"] = {}, args.terrains[0]
     for max_force, attackers in where["gain"].items():
         if max_force == 100:
             where["gain_eval"][max_force] = where["eval"][("attack", args.terrains[0])]
@@ -295,14 +295,17 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
             if k % columns:
                 ax.set_ylabel("")
         handles, labels = axes[0][0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
-                   frameon=False)
+        # about three entries fit the width of one panel: one terrain (the cpu budget) wraps
+        # the legend and the title instead of cutting them off at the figure's edges
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3 * columns),
+                   fontsize=8, frameon=False)
         first = results[0][1]
-        fig.suptitle(f"{PROTOCOL_TITLES[protocol]} ({args.budget} budget: {first['seeds']} "
-                     f"seeds, mean and 95% CI)", fontsize=10)
-        fig.tight_layout(rect=(0, 0.06, 1, 1))
+        separator = "\n" if columns == 1 else " "
+        fig.suptitle(f"{PROTOCOL_TITLES[protocol]}{separator}({args.budget} budget: "
+                     f"{first['seeds']} seeds, mean and 95% CI)", fontsize=10)
+        fig.tight_layout(rect=(0, 0.12 if len(labels) > 3 * columns else 0.06, 1, 1))
         path = os.path.join(out_dir, f"fig_{protocol}.png")
-        fig.savefig(path, dpi=120)
+        fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)
     gain = gain_points(where)
@@ -357,8 +360,13 @@ def final_eta(policy: str) -> Optional[float]:
 
 
 def gain_points(where: dict) -> dict:
-    """{variant: [{max_force, force_N, cost, eta}, ...]} from the gain evaluations there are,
-    force_N and cost each {"mean", "ci95"} over seeds."""
+    """{variant: [{max_force, force_N, cost, eta, cost_none}, ...]} from the gain evaluations
+    there are, force_N and cost each {"mean", "ci95"} over seeds; cost_none is the policy's
+    mean cost without force on the same floor (None before that evaluation)."""
+    unpushed = load_result(os.path.join(REPO, where["eval"].get(
+        ("none", where.get("gain_terrain")), "")), {})
+    cost_none = {run["label"]: run["aggregate"]["mean_cost"]["mean"]
+                 for run in (unpushed or {"runs": []})["runs"]}
     points = {}
     for max_force, path in sorted(where.get("gain_eval", {}).items()):
         result = load_result(os.path.join(REPO, path), {})
@@ -368,7 +376,8 @@ def gain_points(where: dict) -> dict:
             a = run["aggregate"]
             points.setdefault(run["label"], []).append({
                 "max_force": max_force, "force_N": a["mean_force_N"], "cost": a["mean_cost"],
-                "eta": final_eta(where["aliengo"][run["label"]])})
+                "eta": final_eta(where["aliengo"][run["label"]]),
+                "cost_none": cost_none.get(run["label"])})
     return points
 
 
@@ -408,17 +417,23 @@ def summary_table(args: Args, where: dict) -> str:
     if gain:
         lines += ["", "Empirical H-infinity gain (attackers of growing force bound): C / ||d|| "
                       "with ||d|| in units of 100 N, against the eta the policy ended training "
-                      "with (eta-optimal: C / ||d|| below eta).", "",
-                  "| policy | attacker bound (N) | mean force (N) | mean cost C | C / ||d|| | "
-                  "eta at the end of training |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+                      "with (eta-optimal: C / ||d|| below eta). C_none is the policy's cost "
+                      "without force on the same floor, so (C - C_none) / ||d|| is the cost the "
+                      "attacker adds per unit of force, without the policy's own tracking "
+                      "error.", "",
+                  # (a table cell's "|" is escaped: "||d||" would split the cell)
+                  "| policy | attacker bound (N) | mean force (N) | mean cost C | C / \\|\\|d\\|\\| | "
+                  "(C - C_none) / \\|\\|d\\|\\| | eta at the end of training |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for variant, points in gain.items():
             for p in points:
-                ratio = p["cost"]["mean"] / max(p["force_N"]["mean"] / TRAINING_MAX_FORCE_N,
-                                                1e-9)
+                force_norm = max(p["force_N"]["mean"] / TRAINING_MAX_FORCE_N, 1e-9)
+                added = ("-" if p["cost_none"] is None
+                         else f"{(p['cost']['mean'] - p['cost_none']) / force_norm:.3f}")
                 eta = "-" if p["eta"] is None else f"{p['eta']:.3f}"
                 lines.append(f"| {ALIENGO_VARIANTS[variant]} | {p['max_force']} | "
-                             f"{fmt(p, 'force_N', 1)} | {fmt(p, 'cost', 3)} | {ratio:.3f} | "
-                             f"{eta} |")
+                             f"{fmt(p, 'force_N', 1)} | {fmt(p, 'cost', 3)} | "
+                             f"{p['cost']['mean'] / force_norm:.3f} | {added} | {eta} |")
     biped = load_result(os.path.join(REPO, where["eval"].get(("biped-impulse", "flat"), "")),
                         BIPED_VARIANTS)
     if biped is not None:

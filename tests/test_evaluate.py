@@ -450,16 +450,25 @@ def test_reproduce_gain_table_and_figure_from_evaluations(tmp_path):
             "mean_cost": {"mean": cost, "ci95": 0.05}}}]}))
         gain_eval[max_force] = str(path)
     where = {"eval": {}, "gain": {25: {}, 100: {}}, "gain_eval": gain_eval,
-             "aliengo": {"ours": str(run / "policy.npz")}}
+             "aliengo": {"ours": str(run / "policy.npz")}, "gain_terrain": "flat"}
     points = reproduce.gain_points(where)
     assert [p["max_force"] for p in points["ours"]] == [25, 100]
     assert [p["eta"] for p in points["ours"]] == [0.8, 0.8]
     args = reproduce.Args(budget="tiny", terrains=("flat",))
-    table = reproduce.summary_table(args, where)
-    assert "| ours | 25 | 20.0 ± 1.0 | 0.300 ± 0.050 | 1.500 | 0.800 |" in table
-    assert "| ours | 100 | 60.0 ± 1.0 | 0.900 ± 0.050 | 1.500 | 0.800 |" in table
+    table = reproduce.summary_table(args, where)  # before the evaluation without force
+    assert "| ours | 25 | 20.0 ± 1.0 | 0.300 ± 0.050 | 1.500 | - | 0.800 |" in table
     figures = reproduce.build_figures(args, where, str(tmp_path))
     assert figures == [str(tmp_path / "fig_gain.png")] and os.path.getsize(figures[0]) > 1000
+    # with it (cost 0.12 unpushed): (0.3 - 0.12) / 0.2 = 0.9, (0.9 - 0.12) / 0.6 = 1.3
+    unpushed = tmp_path / "none.json"
+    aggregate = {name: {"mean": 0.5, "ci95": 0.1} for name in (
+        "mean_vx", "tracking_error", "fell", "time_to_first_fall_s")}
+    unpushed.write_text(json.dumps({"runs": [{"label": "ours", "aggregate": {
+        **aggregate, "mean_cost": {"mean": 0.12, "ci95": 0.01}}}]}))
+    where["eval"][("none", "flat")] = str(unpushed)
+    table = reproduce.summary_table(args, where)
+    assert "| ours | 25 | 20.0 ± 1.0 | 0.300 ± 0.050 | 1.500 | 0.900 | 0.800 |" in table
+    assert "| ours | 100 | 60.0 ± 1.0 | 0.900 ± 0.050 | 1.500 | 1.300 | 0.800 |" in table
 
 
 def test_reproduce_resumes_a_stopped_training_step(tmp_path, monkeypatch):
