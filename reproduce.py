@@ -422,8 +422,9 @@ def summary_table(args: Args, where: dict) -> str:
                       "attacker adds per unit of force, without the policy's own tracking "
                       "error.", "",
                   # (a table cell's "|" is escaped: "||d||" would split the cell)
-                  "| policy | attacker bound (N) | mean force (N) | mean cost C | C / \\|\\|d\\|\\| | "
-                  "(C - C_none) / \\|\\|d\\|\\| | eta at the end of training |",
+                  "| policy | attacker bound (N) | mean force (N) | mean cost C | "
+                  "C / \\|\\|d\\|\\| | (C - C_none) / \\|\\|d\\|\\| | "
+                  "eta at the end of training |",
                   "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
         for variant, points in gain.items():
             for p in points:

@@ -187,7 +187,8 @@ def cost_transitions(script=hp, T=6, N=3, seed=0):
                   next_cost_value=rng.uniform(0, 150, (T, N)),
                   force_norm=rng.uniform(0, 1, (T, N)), done=done)
     empty = {name: None for name in script.Transition._fields if name not in fields}
-    return script.Transition(**{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()}, **empty)
+    arrays = {name: jnp.asarray(value, jnp.float32) for name, value in fields.items()}
+    return script.Transition(**arrays, **empty)
 
 
 @pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
