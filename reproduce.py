@@ -297,13 +297,14 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         handles, labels = axes[0][0].get_legend_handles_labels()
         # about three entries fit the width of one panel: one terrain (the cpu budget) wraps
         # the legend and the title instead of cutting them off at the figure's edges
-        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3 * columns),
-                   fontsize=8, frameon=False)
+        legend_columns = min(len(labels), 3 * columns)
+        fig.legend(handles, labels, loc="lower center", ncol=legend_columns, fontsize=8,
+                   frameon=False)
         first = results[0][1]
         separator = "\n" if columns == 1 else " "
         fig.suptitle(f"{PROTOCOL_TITLES[protocol]}{separator}({args.budget} budget: "
                      f"{first['seeds']} seeds, mean and 95% CI)", fontsize=10)
-        fig.tight_layout(rect=(0, 0.12 if len(labels) > 3 * columns else 0.06, 1, 1))
+        fig.tight_layout(rect=(0, 0.12 if len(labels) > legend_columns else 0.06, 1, 1))
         path = os.path.join(out_dir, f"fig_{protocol}.png")
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
