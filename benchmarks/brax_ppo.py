@@ -115,6 +115,18 @@ from flax import linen  # noqa: E402
 
 from envs import AliengoConfig, AliengoEnv  # noqa: E402
 
+
+def device_put_replicated(tree, devices):
+    """One stacked copy of every leaf per device, for pmapped functions to take. Brax 0.14.2's
+    PPO calls jax.device_put_replicated, which JAX 0.10 removed (the GPU machines lent here
+    have JAX 0.11), so this stands in for it there."""
+    return jax.tree.map(lambda x: jnp.stack([jnp.asarray(x)] * len(devices)), tree)
+
+
+if not hasattr(jax, "device_put_replicated"):
+    jax.device_put_replicated = device_put_replicated
+
+
 HIDDEN = (512, 256, 128)  # hinf_ppo_aliengo.py's actor_hidden and critic_hidden
 INIT_ACTION_STD = 0.5  # hinf_ppo_aliengo.py's init_action_std
 # info entries that brax's EpisodeWrapper / AutoResetWrapper own, and the env's rng, which

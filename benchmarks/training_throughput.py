@@ -18,6 +18,11 @@ round (ours / env, ours / brax, ours / plain) with their medians.
     python benchmarks/training_throughput.py --num-envs 128 512 --rollout-length 20 --repeats 3
     python benchmarks/training_throughput.py ... --markdown benchmarks/training_table.md
     python benchmarks/training_throughput.py --breakdown --num-envs 512   # where ours spends it
+
+On an unattended machine (benchmarks/gpu_check.sh): --child-timeout-s stops a measurement that
+overruns, --keep-going reports a failed one and goes on with the rest, --json keeps every
+measurement, and --impl warp steps the physics with MuJoCo Warp (env, ours and plain; Brax's PPO
+builds its env itself, in JAX).
 """
 
 from __future__ import annotations
@@ -67,6 +72,14 @@ class Args:
     """time ours' rollout and update apart instead"""
     markdown: Optional[str] = None
     """also write the tables to this file"""
+    json: Optional[str] = None
+    """also write every measurement (and the sizes) to this JSON file"""
+    impl: str = "jax"
+    """MJX implementation: jax | warp (MuJoCo Warp, NVIDIA GPUs, needs warp-lang; not for brax)"""
+    child_timeout_s: float = 0.0
+    """seconds a measurement's process may run before it is stopped (0: no limit)"""
+    keep_going: bool = False
+    """report a measurement that fails or is stopped, and go on with the others"""
 
 
 @dataclasses.dataclass
@@ -81,9 +94,12 @@ class ChildArgs:
     """as Args'"""
     terrain: str = "flat"
     """as Args'"""
+    impl: str = "jax"
+    """as Args'"""
 
 
-def check_measurable(kinds, num_envs, rollout_length: int, iterations: int) -> None:
+def check_measurable(kinds, num_envs, rollout_length: int, iterations: int,
+                     impl: str = "jax") -> None:
     """The sizes the measurements of kinds need (else they would fail in their processes)."""
     if set(kinds) & {"ours", "plain", "breakdown"} and rollout_length % NUM_MINIBATCHES:
         raise UserError(f"--rollout-length: must be a multiple of {NUM_MINIBATCHES} (ours and "
@@ -97,6 +113,25 @@ def check_measurable(kinds, num_envs, rollout_length: int, iterations: int) -> N
         if iterations < 2:  # measure_brax runs iterations + 1, and brax needs 3
             raise UserError(f"--iterations: brax needs at least 2 (it compiles in its first "
                             f"two iterations), got {iterations}; or leave brax out of --kinds")
+        if impl == "warp":
+            raise UserError(f"--impl {impl}: brax builds its env itself, in JAX; leave brax "
+                            f"out of --kinds")
+
+
+def check_impl(impl: str, terrain: str) -> None:
+    """An implementation that exists, whose package is installed, on a terrain it runs."""
+    from envs.legged import IMPLS  # imports JAX (and initialises no device)
+
+    run_utils.check_choice(impl, IMPLS, "impl", "MJX implementation")
+    if impl == "warp":
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            raise UserError("--impl warp: needs warp-lang "
+                            "(pip install -r requirements-warp.txt)") from None
+        if terrain == "curriculum":
+            raise UserError("--impl warp: does not run with --terrain curriculum yet; choose "
+                            "flat or one tile type")
 
 
 def check_terrain(terrain: str) -> None:
@@ -121,10 +156,14 @@ def validate(args: Args) -> Args:
     if len(set(args.kinds)) != len(args.kinds):
         raise UserError(f"--kinds: give each kind once, got {' '.join(args.kinds)}")
     check_measurable(("breakdown",) if args.breakdown else args.kinds, args.num_envs,
-                     args.rollout_length, args.iterations)
-    problem = args.markdown is not None and run_utils.output_problem(args.markdown, folder=False)
-    if problem:
-        raise UserError(f"--markdown: {problem}")
+                     args.rollout_length, args.iterations, args.impl)
+    check_bounds(args, ("child_timeout_s",), 0.0)
+    for flag in ("markdown", "json"):
+        path = getattr(args, flag)
+        problem = path is not None and run_utils.output_problem(path, folder=False)
+        if problem:
+            raise UserError(f"--{flag}: {problem}")
+    check_impl(args.impl, args.terrain)
     check_terrain(args.terrain)
     return args
 
@@ -135,7 +174,8 @@ def validate_child(args: ChildArgs) -> ChildArgs:
     if num_envs < 1:
         raise UserError(f"--child: NUM_ENVS must be >= 1, got {num_envs}")
     check_bounds(args, ("rollout_length", "iterations"), 1)
-    check_measurable((kind,), (num_envs,), args.rollout_length, args.iterations)
+    check_measurable((kind,), (num_envs,), args.rollout_length, args.iterations, args.impl)
+    check_impl(args.impl, args.terrain)
     check_terrain(args.terrain)
     return args
 
@@ -145,17 +185,19 @@ def validate_child(args: ChildArgs) -> ChildArgs:
 # ---------------------------------------------------------------------------------------------
 
 
-def measure_env(num_envs: int, rollout_length: int, iterations: int, terrain: str) -> dict:
+def measure_env(num_envs: int, rollout_length: int, iterations: int, terrain: str,
+                impl: str = "jax") -> dict:
     from benchmarks.env_throughput import timed_rollout
-    from envs import AliengoConfig, AliengoEnv
+    from envs import AliengoConfig, AliengoEnv, legged
 
-    env = AliengoEnv(AliengoConfig(terrain=terrain))
+    env = AliengoEnv(AliengoConfig(terrain=terrain, impl=impl,
+                                   naconmax=legged.WARP_CONTACTS_PER_ENV * num_envs))
     (compile_s, seconds), _ = timed_rollout(env, num_envs, rollout_length, iterations)
     return {"first_iteration_s": compile_s + seconds, "iteration_s": seconds}
 
 
 def build_ours(num_envs: int, rollout_length: int, terrain: str, disturber: str = "learned",
-               hinf_loss: bool = True):
+               hinf_loss: bool = True, impl: str = "jax"):
     """hinf_ppo_aliengo.py's pieces at the benchmark's sizes, on one device: (args, batched
     env, networks, optimisers, initial train state, its sharding)."""
     import hinf_ppo_aliengo as hp
@@ -164,10 +206,10 @@ def build_ours(num_envs: int, rollout_length: int, terrain: str, disturber: str 
     args = hp.validate(hp.Args(num_envs=num_envs, rollout_length=rollout_length,
                                num_minibatches=NUM_MINIBATCHES, update_epochs=UPDATE_EPOCHS,
                                terrain=terrain, disturber=disturber, hinf_loss=hinf_loss,
-                               num_devices=1, run_name="benchmark"))
+                               num_devices=1, run_name="benchmark", impl=impl))
     _, batched_env, networks, optimisers = hp.make_training(args)
     ts, sharding = hp.init_train_state(args, batched_env, networks, optimisers,
-                                       run_utils.make_mesh(1, num_envs))
+                                       run_utils.make_mesh(1, num_envs, impl))
     return args, batched_env, networks, optimisers, ts, sharding
 
 
@@ -184,14 +226,14 @@ def median_seconds(fn, iterations: int) -> float:
 
 
 def measure_script(num_envs: int, rollout_length: int, iterations: int, terrain: str,
-                   variant: str) -> dict:
+                   variant: str, impl: str = "jax") -> dict:
     import jax
 
     import hinf_ppo_aliengo as hp
 
     disturber, hinf_loss = {"ours": ("learned", True), "plain": ("none", False)}[variant]
     args, batched_env, networks, optimisers, ts, sharding = build_ours(
-        num_envs, rollout_length, terrain, disturber, hinf_loss)
+        num_envs, rollout_length, terrain, disturber, hinf_loss, impl)
     train_step = hp.make_train_step(args, batched_env, networks, optimisers, sharding)
     t0 = time.perf_counter()
     ts, _ = jax.block_until_ready(train_step(ts))
@@ -214,14 +256,16 @@ def measure_brax(num_envs: int, rollout_length: int, iterations: int, terrain: s
             "iteration_s": result["iteration_s"]}
 
 
-def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terrain: str) -> dict:
+def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terrain: str,
+                      impl: str = "jax") -> dict:
     """Ours, with its rollout and the rest of the iteration (advantages, the PPO epochs) jitted
     and timed apart."""
     import jax
 
     import hinf_ppo_aliengo as hp
 
-    args, batched_env, networks, optimisers, ts, _ = build_ours(num_envs, rollout_length, terrain)
+    args, batched_env, networks, optimisers, ts, _ = build_ours(num_envs, rollout_length, terrain,
+                                                                impl=impl)
     rollout = jax.jit(lambda ts: hp.rollout(args, batched_env, networks, ts)[:2])
     update = jax.jit(lambda ts, tr: hp.update(args, networks, optimisers, ts,
                                               hp.training_batch(args, tr, ts.eta)[0])[0])
@@ -231,15 +275,16 @@ def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terra
             "update_s": median_seconds(lambda: update(ts, transitions), iterations)}
 
 
-def child(kind: str, num_envs: int, rollout_length: int, iterations: int, terrain: str):
+def child(kind: str, num_envs: int, rollout_length: int, iterations: int, terrain: str,
+          impl: str = "jax"):
     if kind == "env":
-        result = measure_env(num_envs, rollout_length, iterations, terrain)
+        result = measure_env(num_envs, rollout_length, iterations, terrain, impl)
     elif kind == "brax":
         result = measure_brax(num_envs, rollout_length, iterations, terrain)
     elif kind == "breakdown":
-        result = measure_breakdown(num_envs, rollout_length, iterations, terrain)
+        result = measure_breakdown(num_envs, rollout_length, iterations, terrain, impl)
     else:
-        result = measure_script(num_envs, rollout_length, iterations, terrain, kind)
+        result = measure_script(num_envs, rollout_length, iterations, terrain, kind, impl)
     if "iteration_s" in result:
         result["env_steps_per_s"] = num_envs * rollout_length / result["iteration_s"]
     result["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
@@ -251,80 +296,140 @@ def child(kind: str, num_envs: int, rollout_length: int, iterations: int, terrai
 # ---------------------------------------------------------------------------------------------
 
 
+class MeasurementFailed(RuntimeError):
+    """A measurement's process failed or overran --child-timeout-s."""
+
+
 def run_child(kind: str, num_envs: int, args) -> dict:
-    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3", "PYTHONPATH": REPO}
+    env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3",
+           "PYTHONPATH": os.pathsep.join([REPO, *filter(None, [os.environ.get("PYTHONPATH")])])}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)  # compile time is measured: no cache
-    done = subprocess.run(
-        [sys.executable, os.path.abspath(__file__), "--child", kind, str(num_envs),
-         "--rollout-length", str(args.rollout_length), "--iterations", str(args.iterations),
-         "--terrain", args.terrain],
-        env=env, capture_output=True, text=True)
+    command = [sys.executable, os.path.abspath(__file__), "--child", kind, str(num_envs),
+               "--rollout-length", str(args.rollout_length), "--iterations",
+               str(args.iterations), "--terrain", args.terrain, "--impl", args.impl]
+    try:
+        done = subprocess.run(command, env=env, capture_output=True, text=True,
+                              timeout=getattr(args, "child_timeout_s", 0) or None)
+    except subprocess.TimeoutExpired:
+        raise MeasurementFailed(f"{kind} at {num_envs} envs: stopped after "
+                                f"{args.child_timeout_s:g} s (--child-timeout-s)") from None
     lines = [x for x in done.stdout.splitlines() if x.startswith("RESULT ")]
     if done.returncode != 0 or not lines:
-        raise RuntimeError(f"{kind} at {num_envs} envs failed:\n{done.stderr[-3000:]}")
+        raise MeasurementFailed(f"{kind} at {num_envs} envs failed:\n{done.stderr[-3000:]}")
     return json.loads(lines[-1][len("RESULT "):])
 
 
 def child_main(args: ChildArgs):
     args = validate_child(args)
-    child(args.child[0], args.child[1], args.rollout_length, args.iterations, args.terrain)
+    child(args.child[0], args.child[1], args.rollout_length, args.iterations, args.terrain,
+          args.impl)
+
+
+def comparison_tables(args: Args, results: dict) -> list[str]:
+    """Markdown lines: each kind's medians, then the ratios within each round. results:
+    (kind, num_envs) -> one entry per repeat, a measurement or None where it failed."""
+    def ok(kind, n):
+        return [x for x in results.get((kind, n), []) if x is not None]
+
+    lines = ["| envs | kind | env steps/s (median) | runs | first iteration, s (median) "
+             "| peak RSS, GiB (max) |", "| ---: | --- | ---: | --- | ---: | ---: |"]
+    for n in args.num_envs:
+        for kind in args.kinds:
+            rs, all_runs = ok(kind, n), results.get((kind, n), [])
+            if not rs:
+                lines.append(f"| {n} | {kind} | failed | {len(all_runs)} failed | - | - |")
+                continue
+            runs = ", ".join("failed" if x is None else f"{x['env_steps_per_s']:,.0f}"
+                             for x in all_runs)
+            lines.append(f"| {n} | {kind} | {median([x['env_steps_per_s'] for x in rs]):,.0f} "
+                         f"| {runs} | {median([x['first_iteration_s'] for x in rs]):.1f} "
+                         f"| {max(x['peak_rss_gib'] for x in rs):.2f} |")
+    pairs = [(a, b) for a, b in (("ours", "env"), ("ours", "brax"), ("ours", "plain"),
+                                 ("plain", "env"), ("brax", "env"))
+             if a in args.kinds and b in args.kinds]
+    lines += ["", "Ratios of env steps/s within each repeat's round; median (and each round):",
+              "", "| envs | " + " | ".join(f"{a} / {b}" for a, b in pairs) + " |",
+              "| ---: |" + " ---: |" * len(pairs)]
+    for n in args.num_envs:
+        cells = []
+        for a, b in pairs:
+            ratios = [x["env_steps_per_s"] / y["env_steps_per_s"]
+                      for x, y in zip(results.get((a, n), []), results.get((b, n), []))
+                      if x is not None and y is not None]
+            cells.append(f"**{median(ratios):.2f}** ({', '.join(f'{r:.2f}' for r in ratios)})"
+                         if ratios else "-")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def main(args: Args, argv: Optional[list[str]] = None):
-    """The comparison (argv: the command line, for the markdown file's first line)."""
+    """The comparison (argv: the command line, for the markdown file's first line). With
+    --markdown or --json the files are rewritten after every measurement, so a run stopped
+    from outside keeps what it measured."""
     args = validate(args)
-    lines = [f"rollout {args.rollout_length} steps, {NUM_MINIBATCHES} minibatches x "
-             f"{UPDATE_EPOCHS} epochs, MLPs (512, 256, 128), terrain {args.terrain}, "
-             f"{args.repeats} repeats, median of {args.iterations} timed iterations each", ""]
-    print(lines[0], flush=True)
+    command = " ".join(sys.argv[1:] if argv is None else argv)
+    header = (f"rollout {args.rollout_length} steps, {NUM_MINIBATCHES} minibatches x "
+              f"{UPDATE_EPOCHS} epochs, MLPs (512, 256, 128), terrain {args.terrain}, "
+              f"MJX impl {args.impl}, {args.repeats} repeats, median of {args.iterations} "
+              f"timed iterations each")
+    print(header, flush=True)
+    results, failures = {}, []  # (kind, num_envs) -> per repeat, a measurement or None
+
+    def save(lines: list[str]) -> None:
+        for path in filter(None, (args.markdown, args.json)):
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        if args.markdown is not None:
+            with open(args.markdown, "w") as f:
+                f.write(f"`python benchmarks/training_throughput.py {command}`\n\n")
+                f.write("\n".join([header, "", *lines, *failures]) + "\n")
+        if args.json is not None:
+            with open(args.json, "w") as f:
+                json.dump({"command": command, "sizes": {
+                    "rollout_length": args.rollout_length, "iterations": args.iterations,
+                    "repeats": args.repeats, "terrain": args.terrain, "impl": args.impl,
+                    "num_minibatches": NUM_MINIBATCHES, "update_epochs": UPDATE_EPOCHS},
+                    "measurements": [{"kind": k, "num_envs": n, "repeat": i, "result": r}
+                                     for (k, n), rs in results.items()
+                                     for i, r in enumerate(rs)],
+                    "failures": failures}, f, indent=1)
+
+    def measure(kind: str, n: int) -> Optional[dict]:
+        try:
+            return run_child(kind, n, args)
+        except MeasurementFailed as error:
+            if not args.keep_going:
+                raise
+            failures.append(f"failed: {str(error).splitlines()[0]}")
+            print(f"{failures[-1]} (--keep-going: the others go on)\n{error}", flush=True)
+            return None
+
     if args.breakdown:
-        lines += ["| envs | rollout (s) | update (s) | update share |",
-                  "| ---: | ---: | ---: | ---: |"]
+        lines = ["| envs | rollout (s) | update (s) | update share |",
+                 "| ---: | ---: | ---: | ---: |"]
         for n in args.num_envs:
-            rounds = [run_child("breakdown", n, args) for _ in range(args.repeats)]
-            r, u = median([x["rollout_s"] for x in rounds]), median([x["update_s"] for x in rounds])
-            lines.append(f"| {n} | {r:.2f} | {u:.2f} | {u / (r + u):.0%} |")
-            print(lines[-1], flush=True)
+            rounds = [r for r in (measure("breakdown", n) for _ in range(args.repeats)) if r]
+            results[("breakdown", n)] = rounds
+            if rounds:
+                r = median([x["rollout_s"] for x in rounds])
+                u = median([x["update_s"] for x in rounds])
+                lines.append(f"| {n} | {r:.2f} | {u:.2f} | {u / (r + u):.0%} |")
+                print(lines[-1], flush=True)
+            save(lines)
     else:
-        results = {}  # (kind, num_envs) -> list over repeats
         for repeat in range(args.repeats):
             for n in args.num_envs:
                 for kind in args.kinds:
-                    r = run_child(kind, n, args)
+                    r = measure(kind, n)
                     results.setdefault((kind, n), []).append(r)
-                    print(f"repeat {repeat + 1} | {n} envs | {kind:5s} | "
-                          f"{r['env_steps_per_s']:8,.0f} env steps/s | first iteration "
-                          f"{r['first_iteration_s']:6.1f} s | peak RSS {r['peak_rss_gib']:.2f} GiB",
-                          flush=True)
-        lines += ["| envs | kind | env steps/s (median) | runs | first iteration, s (median) "
-                  "| peak RSS, GiB (max) |", "| ---: | --- | ---: | --- | ---: | ---: |"]
-        for n in args.num_envs:
-            for kind in args.kinds:
-                rs = results[kind, n]
-                runs = ", ".join(f"{x['env_steps_per_s']:,.0f}" for x in rs)
-                lines.append(f"| {n} | {kind} | {median([x['env_steps_per_s'] for x in rs]):,.0f} "
-                             f"| {runs} | {median([x['first_iteration_s'] for x in rs]):.1f} "
-                             f"| {max(x['peak_rss_gib'] for x in rs):.2f} |")
-        pairs = [(a, b) for a, b in (("ours", "env"), ("ours", "brax"), ("ours", "plain"),
-                                     ("plain", "env"), ("brax", "env"))
-                 if a in args.kinds and b in args.kinds]
-        lines += ["", "Ratios of env steps/s within each repeat's round; median (and each round):",
-                  "", "| envs | " + " | ".join(f"{a} / {b}" for a, b in pairs) + " |",
-                  "| ---: |" + " ---: |" * len(pairs)]
-        for n in args.num_envs:
-            cells = []
-            for a, b in pairs:
-                ratios = [x["env_steps_per_s"] / y["env_steps_per_s"]
-                          for x, y in zip(results[a, n], results[b, n])]
-                cells.append(f"**{median(ratios):.2f}** ({', '.join(f'{r:.2f}' for r in ratios)})")
-            lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    print("\n".join(lines[1:]), flush=True)
-    if args.markdown is not None:
-        os.makedirs(os.path.dirname(os.path.abspath(args.markdown)), exist_ok=True)
-        command = " ".join(sys.argv[1:] if argv is None else argv)
-        with open(args.markdown, "w") as f:
-            f.write(f"`python benchmarks/training_throughput.py {command}`\n\n")
-            f.write("\n".join(lines) + "\n")
+                    save(comparison_tables(args, results))
+                    if r is not None:
+                        print(f"repeat {repeat + 1} | {n} envs | {kind:5s} | "
+                              f"{r['env_steps_per_s']:8,.0f} env steps/s | first iteration "
+                              f"{r['first_iteration_s']:6.1f} s | peak RSS "
+                              f"{r['peak_rss_gib']:.2f} GiB", flush=True)
+        lines = comparison_tables(args, results)
+    print("\n".join(lines + failures), flush=True)
+    save(lines)
 
 
 def cli(argv: Optional[list[str]] = None) -> int:
