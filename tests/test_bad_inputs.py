@@ -828,5 +828,6 @@ def test_the_benchmarks_reach_their_work_with_valid_flags(monkeypatch, capfd):
     assert [argv[:3] for argv in started] == [["--child", kind, str(n)] for n in (8, 12)
                                               for kind in tt.KINDS]
     assert all(tt.cli(argv) == 0 for argv in started)
-    assert measured == [(kind, n, 4, 2, "discrete") for n in (8, 12) for kind in tt.KINDS]
+    assert measured == [(kind, n, 4, 2, "discrete", "jax") for n in (8, 12)
+                        for kind in tt.KINDS]
     assert "| 12 | ours |" in capfd.readouterr().out
