@@ -3,7 +3,7 @@
 #
 # The GPU machines lent through the device tool have JAX (0.11), flax, optax, orbax and numpy,
 # but not MuJoCo, MJX, Brax or tyro, and reach no package index; a call carries at most 64 MiB,
-# of which this repo's tracked files (policies, figures) take about 46 MiB. So this script
+# of which this repo's tracked files (policies, figures) take 48 MiB (2026-12-18). So this script
 # downloads the missing wheels at requirements.txt's pins, unpacks them, leaves out what the
 # scripts never import (MuJoCo's viewer, studio and renderer, MJX's test models) and packs the
 # rest as .gpu/site.tar.xz (about 6 MB). gpu_check.sh unpacks it into /tmp/gpu_site.
@@ -38,3 +38,11 @@ mkdir -p "$DEST"
 tar -cJf "$DEST/site.tar.xz" -C "$WORK" gpu_site
 echo "$DEST/site.tar.xz: $(du -h "$DEST/site.tar.xz" | cut -f1), Python $PY_VERSION:" \
      "${PACKAGES[*]}"
+cd "$REPO"
+TRAVELS=$(( $(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1) \
+            + $(du -b "$DEST/site.tar.xz" | cut -f1) ))
+echo "a device call carries the tracked files and it: $((TRAVELS / 1048576)) MiB of 64"
+if ((TRAVELS > 64 * 1048576)); then
+    echo "over the device tool's 64 MiB: the call would be refused" >&2
+    exit 1
+fi
