@@ -1072,11 +1072,7 @@ def validate(args: Args) -> Args:
                         "init_action_std", "disturber_init_std", "episode_length_s",
                         "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":
-        try:
-            import warp  # noqa: F401
-        except ImportError:
-            raise UserError("--impl warp: needs warp-lang "
-                            "(pip install -r requirements-warp.txt)") from None
+        run_utils.check_warp()
     if args.run_name is None:
         variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
         args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"

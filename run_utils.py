@@ -81,6 +81,19 @@ def check_layers(args, names: Iterable[str]) -> None:
             raise UserError(f"{flag(name)}: needs one or more layer widths >= 1, got {widths}")
 
 
+def check_warp(terrain: Optional[str] = None) -> None:
+    """What --impl warp needs: warp-lang installed, and a floor Warp runs (terrain None: the
+    program has no terrain flag)."""
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        raise UserError("--impl warp: needs warp-lang "
+                        "(pip install -r requirements-warp.txt)") from None
+    if terrain == "curriculum":  # restart_states indexes every leaf of the pool
+        raise UserError("--impl warp: does not run with --terrain curriculum yet (Warp's "
+                        "contact buffer has no env axis); choose flat or one tile type")
+
+
 def check_run_name(run_name: str) -> None:
     """A run name is one folder under runs/: not empty, no path separators, not . or .."""
     if (not run_name or run_name in (".", "..") or "/" in run_name or "\\" in run_name

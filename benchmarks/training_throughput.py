@@ -124,14 +124,7 @@ def check_impl(impl: str, terrain: str) -> None:
 
     run_utils.check_choice(impl, IMPLS, "impl", "MJX implementation")
     if impl == "warp":
-        try:
-            import warp  # noqa: F401
-        except ImportError:
-            raise UserError("--impl warp: needs warp-lang "
-                            "(pip install -r requirements-warp.txt)") from None
-        if terrain == "curriculum":
-            raise UserError("--impl warp: does not run with --terrain curriculum yet; choose "
-                            "flat or one tile type")
+        run_utils.check_warp(terrain)
 
 
 def check_terrain(terrain: str) -> None:
@@ -309,7 +302,7 @@ def run_child(kind: str, num_envs: int, args) -> dict:
                str(args.iterations), "--terrain", args.terrain, "--impl", args.impl]
     try:
         done = subprocess.run(command, env=env, capture_output=True, text=True,
-                              timeout=getattr(args, "child_timeout_s", 0) or None)
+                              timeout=args.child_timeout_s or None)
     except subprocess.TimeoutExpired:
         raise MeasurementFailed(f"{kind} at {num_envs} envs: stopped after "
                                 f"{args.child_timeout_s:g} s (--child-timeout-s)") from None
