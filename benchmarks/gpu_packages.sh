@@ -3,7 +3,7 @@
 #
 # The GPU machines lent through the device tool have JAX (0.11), flax, optax, orbax and numpy,
 # but not MuJoCo, MJX, Brax or tyro, and reach no package index; a call carries at most 64 MiB,
-# of which this repo's tracked files (policies, figures) take 48 MiB (2026-12-18). So this script
+# of which this repo's tracked files (policies, figures) take 54 MiB (2026-12-18). So this script
 # downloads the missing wheels at requirements.txt's pins, unpacks them, leaves out what the
 # scripts never import (MuJoCo's viewer, studio and renderer, MJX's test models) and packs the
 # rest as .gpu/site.tar.xz (about 6 MB). gpu_check.sh unpacks it into /tmp/gpu_site.
