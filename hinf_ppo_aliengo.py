@@ -197,6 +197,9 @@ class Args:
     lambda's dual step keeps the per-step h_t"""
     cost_gamma: float = 0.99
     """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
+    cost_critic_learning_rate: Optional[float] = None
+    """V_cost's own fixed Adam step size; None: the actor's KL-adapted rate, as V has. h_t
+    differences V_cost, so its error enters the actor's term at every step"""
     disturber_learning_rate: float = 1e-3
     """learning rate of the disturber"""
     disturber_init_std: float = 0.2
@@ -649,7 +652,8 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
 def training_batch(args: Args, transitions: Transition, eta):
     """Algorithm 1's "compute advantage estimation", for the reward (A, V's targets), the cost
     (V_cost's targets), the H-infinity term h_t and the disturber's return. Returns (the
-    update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda)."""
+    update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda; the
+    diagnostics of V_cost's fit and of the actor's H-infinity term, logged under hinf/)."""
     advantages, returns = gae(transitions.reward, transitions.value, transitions.next_value,
                               transitions.done, args.gamma, args.gae_lambda)
     batch = {
@@ -658,11 +662,15 @@ def training_batch(args: Args, transitions: Transition, eta):
         "action_mean": transitions.action_mean, "value": transitions.value,
         "return": returns, "advantage": normalise(advantages),
     }
+    diagnostics = {}
     if uses_cost_critic(args):
         _, cost_returns = gae(transitions.cost, transitions.cost_value,
                               transitions.next_cost_value, transitions.done, args.cost_gamma,
                               args.gae_lambda)
         batch.update(cost_value=transitions.cost_value, cost_return=cost_returns)
+        # V_cost's error against its own targets before the update, in cost units
+        diagnostics["cost_value_rmse"] = jnp.sqrt(jnp.mean(
+            jnp.square(cost_returns - transitions.cost_value)))
     h = jnp.zeros_like(transitions.cost)
     if args.hinf_loss:
         h = hinf_term(eta, transitions.force_norm, transitions.cost, transitions.cost_value,
@@ -675,11 +683,13 @@ def training_batch(args: Args, transitions: Transition, eta):
         # PPO advantage by orders of magnitude. The dual step keeps the raw mean.
         h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, transitions, args)
         batch["h"] = normalise(h_actor)
+        diagnostics.update(h_actor_std=jnp.std(h_actor),  # what the normalisation divides by
+                           h_advantage_corr=jnp.mean(batch["h"] * batch["advantage"]))
     if args.disturber == "learned":
         batch.update(disturber_sample=transitions.disturber_sample,
                      disturber_log_prob=transitions.disturber_log_prob,
                      disturber_advantage=normalise(disturber_advantage(transitions, eta, args)))
-    return batch, h
+    return batch, h, diagnostics
 
 
 # ---------------------------------------------------------------------------------------------
@@ -826,9 +836,14 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
         opt_state.hyperparams["learning_rate"] = learning_rate
         updates, opt_state = optimiser.update(grads, opt_state, params)
-        if "estimator" in updates:  # Adam's step is lr x a direction that does not depend on lr
-            updates["estimator"] = jax.tree.map(
-                lambda u: u * (args.estimator_learning_rate / learning_rate), updates["estimator"])
+        # Adam's step is lr x a direction that does not depend on lr: a network with a fixed
+        # rate of its own has its step rescaled from the actor's KL-adapted rate to that one
+        own_rates = {"estimator": args.estimator_learning_rate,
+                     "cost_critic": args.cost_critic_learning_rate}
+        for name, own_rate in own_rates.items():
+            if name in updates and own_rate is not None:
+                updates[name] = jax.tree.map(lambda u: u * (own_rate / learning_rate),
+                                             updates[name])
         params = optax.apply_updates(params, updates)
         if args.disturber == "learned":
             d_grads, d_metrics = jax.grad(disturber_loss, has_aux=True)(
@@ -896,7 +911,7 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
     train_state, transitions, ends = rollout(args, batched_env, networks, train_state)
 
     # Compute advantage estimation: A for the reward, V_cost's targets, h_t, the disturber's return
-    batch, h = training_batch(args, transitions, train_state.eta)
+    batch, h, diagnostics = training_batch(args, transitions, train_state.eta)
 
     # Update pi (PPO + lambda L_Hinf), V and V_cost, and the disturber (PPO on C - eta ||d||)
     train_state, losses = update(args, networks, optimisers, train_state, batch)
@@ -918,7 +933,7 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
         obs_stats=train_state.obs_stats.update(transitions.obs),
         privileged_stats=train_state.privileged_stats.update(transitions.privileged_obs))
     metrics = iteration_metrics(args, batched_env.env.dt, train_state, transitions, ends,
-                                losses, l_hinf, eta_skipped, rollout_log_std)
+                                losses, l_hinf, diagnostics, eta_skipped, rollout_log_std)
     return train_state, metrics
 
 
@@ -943,7 +958,7 @@ def velocity_error(privileged_obs):
 
 
 def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
-                      eta_skipped, rollout_log_std):
+                      diagnostics, eta_skipped, rollout_log_std):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
     and "finite": False when a network, eta, lambda or a loss is NaN or inf (the loop stops)."""
     episodes = jnp.sum(ends.done)
@@ -972,6 +987,7 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
         "l_hinf": l_hinf,
         "force_N": jnp.mean(transitions.force_norm) * args.max_force,
         "eta_update_skipped": eta_skipped.astype(jnp.float32),
+        **diagnostics,
     }
     if "l_hinf_surrogate" in losses:
         hinf["l_hinf_surrogate"] = losses.pop("l_hinf_surrogate")
@@ -1162,7 +1178,7 @@ def validate(args: Args) -> Args:
                         f"--rollout-length {args.rollout_length}")
     check_bounds(args, ("num_devices",), 0)
     check_bounds(args, ("learning_rate", "disturber_learning_rate", "estimator_learning_rate",
-                        "clip_coef",
+                        "cost_critic_learning_rate", "clip_coef",
                         "init_action_std", "final_action_std", "disturber_init_std",
                         "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":

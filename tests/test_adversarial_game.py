@@ -162,7 +162,7 @@ def test_a_fall_bootstraps_the_absorbing_maximum_cost_in_h_and_both_cost_targets
         done=done, force_norm=force_norm, disturber_sample=np.zeros((T, N, 3)),
         disturber_log_prob=zeros)
     eta = 0.7
-    batch, h = script.training_batch(args, tr, eta)
+    batch, h, _ = script.training_batch(args, tr, eta)
 
     # h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1): at the fall, V_cost(s_t+1) = worst
     np.testing.assert_allclose(h, eta * force_norm - cost + cost_value - next_cost_value,
@@ -261,7 +261,7 @@ def test_the_hinf_term_prefers_the_action_that_does_not_fall(script):
             next_value=zeros, next_cost_value=next_cost_value, reward=zeros,
             cost=jnp.full((1, B), 0.5), done=fell, force_norm=jnp.full((1, B), 0.3),
             disturber_sample=jnp.zeros((1, B, 3)), disturber_log_prob=zeros)
-        batch, _ = script.training_batch(args, tr, 1.0)
+        batch, _, _ = script.training_batch(args, tr, 1.0)
         batch = jax.tree.map(lambda x: x[0], batch)
         batch["action_log_std"] = jnp.broadcast_to(log_std, mean.shape)
 

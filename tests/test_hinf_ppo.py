@@ -226,8 +226,8 @@ def test_actor_sees_the_gae_term_while_lambda_keeps_the_per_step_h(script):
     tr = tr._replace(reward=zeros, value=zeros, next_value=zeros, obs=zeros, privileged_obs=zeros,
                      action=zeros, log_prob=zeros, action_mean=zeros)
     base = dict(disturber="curriculum")
-    batch_0, h_0 = script.training_batch(script.Args(**base), tr, 2.0)
-    batch_g, h_g = script.training_batch(script.Args(**base, hinf_gae_lambda=0.95), tr, 2.0)
+    batch_0, h_0, _ = script.training_batch(script.Args(**base), tr, 2.0)
+    batch_g, h_g, _ = script.training_batch(script.Args(**base, hinf_gae_lambda=0.95), tr, 2.0)
     np.testing.assert_allclose(h_g, h_0)  # the dual step's raw h_t is unchanged
     np.testing.assert_allclose(batch_0["h"], script.normalise(h_0), rtol=1e-5, atol=1e-5)
     expected = script.normalise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
