@@ -39,7 +39,8 @@ from flax import linen as nn
 from flax import struct
 
 import run_utils
-from envs import A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv, disturbance, legged, terrain
+from envs import (A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv, a1_biped, aliengo,
+                  disturbance, legged, terrain)
 from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker
 from run_utils import UserError, check_bounds
 
@@ -79,9 +80,12 @@ class Args:
     """write the checkpoint and attacker.npz every this many iterations (and always at the end
     and on Ctrl-C / SIGTERM)"""
     resume: Optional[str] = None
-    """path of an attack checkpoint (.npz) to continue from; its run's arguments are used: a flag
-    not given keeps the checkpoint's value, and only --iterations and the logging and saving
-    flags may be given another"""
+    """path of an attack checkpoint (.npz) to continue from, in its own folder; its run's
+    arguments are used: a flag not given keeps the checkpoint's value, and only --iterations and
+    the logging and saving flags may be given another"""
+    start_over: bool = False
+    """start a new attack in runs/{run_name} although an earlier run is there: that run's folder
+    is moved aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
 
     # --- environment
     terrain: str = "flat"
@@ -154,6 +158,8 @@ def validate(args: Args) -> Args:
     if args.policy is None and args.resume is None:
         raise UserError("--policy: required, the policy.npz of the policy to attack")
     run_utils.check_finite(args)
+    run_utils.check_seed(args.seed)
+    run_utils.check_run_name(args.exp_name, "--exp-name")
     if args.command is not None and not all(math.isfinite(x) for x in args.command):
         raise UserError(f"--command: must be finite numbers, got {args.command}")
     run_utils.check_choice(args.disturber, DISTURBERS, "disturber", "disturber")
@@ -756,9 +762,9 @@ class Logger:
     """One line to stdout every log_every iterations, every iteration to
     runs/{run_name}/metrics.jsonl, and to wandb with --track, under the same keys."""
 
-    def __init__(self, args: Args, run_dir: str):
-        self.args = args
-        self.file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+    def __init__(self, args: Args, run_dir: str, start_iteration: int = 0):
+        self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.file = run_utils.open_log(run_dir, start_iteration)
         self.wandb = None
         if args.track:
             import wandb
@@ -829,46 +835,55 @@ def main(args: Args) -> dict:
     policy = read_policy(args.policy)
     robot = policy.meta["robot"]
     args = resolve_for_robot(args, robot)
+    config = AliengoConfig() if robot == "aliengo" else A1BipedConfig()
+    run_utils.check_episode_length(args, "episode_length_s", config.dt)
+    if args.command is not None:
+        run_utils.check_command(args.command, config, "--command")
+    privileged = sum(size for _, size in (aliengo if robot == "aliengo" else a1_biped
+                                          ).PRIVILEGED_LAYOUT)
+    run_utils.check_memory(jax.devices()[:1], args.num_envs, args.rollout_length,
+                           policy.input_size + privileged + 2 * 3 + 8)
     env = make_env(args, robot)
     check_policy_fits(policy, env, args.policy)
-    run_dir = run_utils.prepare_run_dir(args.run_name, args, resuming=bool(args.resume))
+    with run_utils.run_folder(args, args.resume, args.start_over) as run_dir:
+        batched_env = BatchedEnv(env, args.num_envs)
+        networks, optimisers = make_networks(args), make_optimisers(args)
+        attack_state = init_attack_state(args, batched_env, networks, optimisers)
+        if args.resume:
+            attack_state = jax.tree.map(jnp.asarray,
+                                        run_utils.load_checkpoint(args.resume, attack_state))
+            print(f"resumed from {args.resume} at iteration {int(attack_state.iteration)} of "
+                  f"{args.iterations}", flush=True)
+        attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
+        frozen = policy_arrays(policy)
 
-    batched_env = BatchedEnv(env, args.num_envs)
-    networks, optimisers = make_networks(args), make_optimisers(args)
-    attack_state = init_attack_state(args, batched_env, networks, optimisers)
-    if args.resume:
-        attack_state = jax.tree.map(jnp.asarray,
-                                    run_utils.load_checkpoint(args.resume, attack_state))
-        print(f"resumed from {args.resume} at iteration {int(attack_state.iteration)} of "
-              f"{args.iterations}", flush=True)
-    attack_step = make_attack_step(args, batched_env, policy, networks, optimisers)
-    frozen = policy_arrays(policy)
+        checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
+        attacker_path = os.path.join(run_dir, "attacker.npz")
 
-    checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
-    attacker_path = os.path.join(run_dir, "attacker.npz")
+        def save(attack_state):
+            run_utils.save_checkpoint(checkpoint_path, attack_state, args)
+            save_attacker_file(attacker_path, attack_state, args, robot)
 
-    def save(attack_state):
-        run_utils.save_checkpoint(checkpoint_path, attack_state, args)
-        save_attacker_file(attacker_path, attack_state, args, robot)
-
-    print(f"run {args.run_name}: attacking {args.policy} ({robot}), disturber={args.disturber} "
-          f"max_force={args.max_force:g} N eta={args.eta:g}{' (fixed)' if args.fixed_eta else ''} "
-          f"command={args.command} terrain={args.terrain if robot == 'aliengo' else 'flat'} "
-          f"num_envs={args.num_envs} rollout={args.rollout_length} -> {run_dir}", flush=True)
-    print(f"compiling the attack step and running iteration {int(attack_state.iteration) + 1} "
-          "(about a minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is done",
-          flush=True)
-    logger = Logger(args, run_dir)
-    try:
-        attack_state, metrics, stopped = run_utils.train_loop(
-            lambda state: attack_step(state, frozen), attack_state, iterations=args.iterations,
-            steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
-            save_every=args.save_every, checkpoint_path=checkpoint_path)
-    finally:
-        logger.close()
-    if not stopped:
-        print(f"done: {int(attack_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-              f"attacker {attacker_path}", flush=True)
+        print(f"run {args.run_name}: attacking {args.policy} ({robot}), disturber="
+              f"{args.disturber} max_force={args.max_force:g} N eta={args.eta:g}"
+              f"{' (fixed)' if args.fixed_eta else ''} command={args.command} terrain="
+              f"{args.terrain if robot == 'aliengo' else 'flat'} num_envs={args.num_envs} "
+              f"rollout={args.rollout_length} -> {run_dir}", flush=True)
+        print(f"compiling the attack step and running iteration {int(attack_state.iteration) + 1}"
+              " (about a minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is "
+              "done", flush=True)
+        logger = Logger(args, run_dir, int(attack_state.iteration))
+        try:
+            attack_state, metrics, stopped = run_utils.train_loop(
+                lambda state: attack_step(state, frozen), attack_state,
+                iterations=args.iterations,
+                steps_per_iteration=args.num_envs * args.rollout_length, save=save,
+                log=logger.log, save_every=args.save_every, checkpoint_path=checkpoint_path)
+        finally:
+            logger.close()
+        if not stopped:
+            print(f"done: {int(attack_state.iteration)} iterations; checkpoint {checkpoint_path}, "
+                  f"attacker {attacker_path}", flush=True)
     if metrics:
         print(f"last iteration: cost {metrics['charts/cost']:.3f}, mean force "
               f"{metrics['hinf/force_N']:.1f} N, eta {metrics['hinf/eta']:.3f}, task reward "

@@ -28,7 +28,7 @@ import sys
 import time
 from typing import Optional
 
-from run_utils import output_problem
+from run_utils import UserError, check_command, check_seed, output_problem
 
 if "--video" in sys.argv:  # MuJoCo picks its OpenGL backend when it is imported
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -86,10 +86,6 @@ class Args:
     """seed of the seeds: episode s uses fold_in(PRNGKey(seed), s)"""
 
 
-class UserError(Exception):
-    """A bad flag or file: reported as one line, exit code 2, no traceback."""
-
-
 def validate(args: Args) -> Args:
     """Everything that can be checked without reading files or building an env; all but the
     terrain's name before the heavy imports."""
@@ -122,8 +118,7 @@ def validate(args: Args) -> Args:
         raise UserError(f"--axis: must be one of {', '.join(AXES)}, got {args.axis!r}")
     if args.command_vx is not None and not math.isfinite(args.command_vx):
         raise UserError(f"--command-vx: must be a finite velocity (m/s), got {args.command_vx}")
-    if not 0 <= args.seed < 2**32:
-        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    check_seed(args.seed)
     if any(not label.strip() for label in args.labels):
         raise UserError("--labels: a label is empty")
     if args.out_dir is None:
@@ -771,6 +766,8 @@ def main(args: Args) -> dict:
     robot, policies, attackers, labels = load_inputs(args)
     if args.command_vx is None:
         args.command_vx = 1.0 if robot == "aliengo" else 0.0
+    check_command((args.command_vx,), AliengoConfig() if robot == "aliengo" else A1BipedConfig(),
+                  "--command-vx")
     env = make_env(robot, args, EVAL_MAX_FORCE)
     check_sizes(env, policies, attackers, args)
     os.makedirs(args.out_dir, exist_ok=True)

@@ -39,8 +39,9 @@ from flax import linen as nn
 from flax import struct
 
 import run_utils
-from envs import A1BipedConfig, A1BipedEnv, disturbance, legged
+from envs import A1BipedConfig, A1BipedEnv, a1_biped, disturbance, legged
 from envs.a1_biped import R_TASK_MAX, REWARD_SCALES
+from envs.policy import observation_layout
 from run_utils import UserError, check_bounds, flag
 
 # ---------------------------------------------------------------------------------------------
@@ -58,6 +59,7 @@ VARIANTS = {
     "ours": ("learned", True),
     "baseline": ("uniform", False),
 }
+VARIANT_FIELDS = ("disturber", "hinf_loss")  # what --variant sets
 DISTURBERS = ("learned", "curriculum", "uniform", "none")
 
 
@@ -81,9 +83,12 @@ class Args:
     save_every: int = 100
     """write a checkpoint every this many iterations (and always at the end)"""
     resume: Optional[str] = None
-    """path of a checkpoint (.npz) to continue from; its run's arguments are used: a flag
-    not given keeps the checkpoint's value, and only --iterations and the logging, saving and
-    device flags may be given another"""
+    """path of a checkpoint (.npz) to continue from, in its own folder; its run's arguments are
+    used: a flag not given keeps the checkpoint's value, and only --iterations and the logging,
+    saving and device flags may be given another"""
+    start_over: bool = False
+    """start a new run in runs/{run_name} although an earlier run is there: that run's folder is
+    moved aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
 
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
     num_envs: int = 4096
@@ -1011,9 +1016,10 @@ class Logger:
     """One line to stdout every log_every iterations, every iteration to
     runs/{run_name}/metrics.jsonl, and to wandb with --track, under the same keys."""
 
-    def __init__(self, args: Args, run_dir: str, write: bool = True):
-        self.args = args
-        self.file = open(os.path.join(run_dir, "metrics.jsonl") if write else os.devnull, "a")
+    def __init__(self, args: Args, run_dir: str, write: bool = True, start_iteration: int = 0):
+        self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.file = run_utils.open_log(run_dir, start_iteration) if write else open(os.devnull,
+                                                                                    "a")
         self.write = write
         self.wandb = None
         if args.track and write:
@@ -1058,9 +1064,10 @@ class Logger:
 def validate(args: Args) -> Args:
     """Resolve --variant and turn every bad flag or combination into one readable error."""
     if args.variant is not None:
-        run_utils.check_choice(args.variant, VARIANTS, "variant", "variant")
-        args.disturber, args.hinf_loss = VARIANTS[args.variant]
+        run_utils.check_variant(args, VARIANTS, VARIANT_FIELDS)
     run_utils.check_finite(args)
+    run_utils.check_seed(args.seed)
+    run_utils.check_processes(args)
     run_utils.check_choice(args.disturber, DISTURBERS, "disturber", "disturber")
     run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
     check_bounds(args, ("eta",), 0.0, low_open=True)
@@ -1091,10 +1098,10 @@ def validate(args: Args) -> Args:
                         "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":
         run_utils.check_warp()
-    if args.run_name is None:
-        variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
-        args.run_name = f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}"
-    run_utils.check_run_name(args.run_name)
+    run_utils.check_episode_length(args, "episode_length_s", A1BipedConfig().dt)
+    variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
+    run_utils.check_names(args, lambda: f"{args.exp_name}__{variant}__{args.seed}__"
+                                        f"{int(time.time())}")
     return args
 
 
@@ -1112,11 +1119,17 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv)
         "actor_hidden": list(args.actor_hidden), "activation": "elu",
         "obs_size": int(env.observation_size["state"][0]), "action_size": env.action_size,
         "history_length": env.config.history_length, "action_scale": env.config.action_scale,
+        "layout": observation_layout("a1_biped", env.config.history_length),
         "control_dt": env.dt, "normaliser_clip": 10.0,
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
     }
     run_utils.write_npz(path, arrays, meta)
 
+
+# float32 values a rollout stores per env and step (observation, privileged observation, action
+# and its mean, force, scalars), for run_utils.check_memory's lower bound
+ROLLOUT_FLOATS = (A1BipedConfig().history_length * legged.PROPRIO_SIZE
+                  + sum(size for _, size in a1_biped.PRIVILEGED_LAYOUT) + 2 * 12 + 3 + 8)
 
 # What --resume may change: how long the run goes on and where it runs; the rest is the
 # checkpoint's (run_utils.resumed_args refuses a different value).
@@ -1131,41 +1144,42 @@ def main(args: Args) -> dict:
     args = validate(args)
     run_utils.connect_processes(args.coordinator_address, args.num_processes, args.process_id)
     mesh = run_utils.make_mesh(args.num_devices, args.num_envs, args.impl)
+    run_utils.check_memory(mesh.devices.flat, args.num_envs, args.rollout_length, ROLLOUT_FLOATS)
     report = print if run_utils.is_main_process() else (lambda *_, **__: None)
     env, batched_env, networks, optimisers = make_training(args)  # (an env error: no folder)
-    run_dir = run_utils.prepare_run_dir(args.run_name, args, resuming=bool(args.resume))
-    train_state, sharding = init_train_state(args, batched_env, networks, optimisers, mesh)
-    if args.resume:
-        train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
-                                           sharding)
-        report(f"resumed from {args.resume} at iteration {int(train_state.iteration)} of "
-               f"{args.iterations}", flush=True)
-    step = make_train_step(args, batched_env, networks, optimisers, sharding)
+    with run_utils.run_folder(args, args.resume, args.start_over, report) as run_dir:
+        train_state, sharding = init_train_state(args, batched_env, networks, optimisers, mesh)
+        if args.resume:
+            train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
+                                               sharding)
+            report(f"resumed from {args.resume} at iteration {int(train_state.iteration)} of "
+                   f"{args.iterations}", flush=True)
+        step = make_train_step(args, batched_env, networks, optimisers, sharding)
 
-    checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
-    policy_path = os.path.join(run_dir, "policy.npz")
+        checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
+        policy_path = os.path.join(run_dir, "policy.npz")
 
-    def save(train_state):
-        run_utils.save_checkpoint(checkpoint_path, train_state, args)
-        save_policy(policy_path, train_state, args, env)
+        def save(train_state):
+            run_utils.save_checkpoint(checkpoint_path, train_state, args)
+            save_policy(policy_path, train_state, args, env)
 
-    report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
-           f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
-           f"processes={jax.process_count()} -> {run_dir}", flush=True)
-    report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}: "
-           "on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C stops "
-           "at once until it is done", flush=True)
-    logger = Logger(args, run_dir, write=run_utils.is_main_process())
-    try:
-        train_state, metrics, stopped = run_utils.train_loop(
-            step, train_state, iterations=args.iterations,
-            steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
-            save_every=args.save_every, checkpoint_path=checkpoint_path, report=report)
-    finally:
-        logger.close()
-    if not stopped:
-        report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-               f"policy {policy_path}", flush=True)
+        report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
+               f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
+               f"processes={jax.process_count()} -> {run_dir}", flush=True)
+        report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}"
+               ": on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C "
+               "stops at once until it is done", flush=True)
+        logger = Logger(args, run_dir, run_utils.is_main_process(), int(train_state.iteration))
+        try:
+            train_state, metrics, stopped = run_utils.train_loop(
+                step, train_state, iterations=args.iterations,
+                steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
+                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report)
+        finally:
+            logger.close()
+        if not stopped:
+            report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
+                   f"policy {policy_path}", flush=True)
     if metrics:
         report(f"last iteration: stood up {show(metrics['charts/stood_up'], '.2f')}, r_ori "
                f"{show(metrics['charts/r_ori'], '.3f')}, task reward "
@@ -1177,7 +1191,7 @@ def main(args: Args) -> dict:
 
 
 def cli(argv: Optional[list[str]] = None) -> int:
-    return run_utils.run_cli(main, Args, argv)
+    return run_utils.run_cli(main, Args, argv, variants=(VARIANTS, VARIANT_FIELDS))
 
 
 if __name__ == "__main__":

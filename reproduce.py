@@ -223,6 +223,14 @@ def plan(args: Args) -> tuple[list, dict]:
     return steps, where
 
 
+def has_run_folder(step: Step) -> bool:
+    """The step trains into runs/NAME (--run-name NAME) and that folder exists already."""
+    if "--run-name" not in step.command:
+        return False
+    name = step.command[step.command.index("--run-name") + 1]
+    return os.path.isdir(os.path.join(REPO, "runs", name))
+
+
 def done(step: Step) -> bool:
     """The step's output exists; for a training step, a policy at its iterations or past them
     (a run continued longer is not trained again)."""
@@ -523,6 +531,8 @@ def main(args: Args) -> int:
         checkpoint = resumable(step)
         if checkpoint and not args.force:  # a training run stopped before its last iteration
             step = dataclasses.replace(step, command=step.command + ["--resume", checkpoint])
+        elif has_run_folder(step):  # rerun or unfinished: the old folder is moved aside
+            step = dataclasses.replace(step, command=step.command + ["--start-over"])
         print(f"[{i}/{len(steps)}] {step.name}: {shell_line(step.command)}", flush=True)
         t0 = time.time()
         code = subprocess.call(step.command, cwd=REPO)

@@ -18,13 +18,16 @@ without loading it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import signal
 import sys
 import time
+import zipfile
 from typing import Callable, Iterable, Optional
 
 import numpy as np
@@ -36,6 +39,15 @@ import numpy as np
 
 class UserError(Exception):
     """A bad flag or file: reported as one line, exit code 2, no traceback."""
+
+
+class SaveError(Exception):
+    """An output could not be written (a full disk, a read-only or over-quota folder): one
+    line naming the file and the last good checkpoint, exit code 3. The partial file is
+    deleted; the run's folder keeps its last complete checkpoint, policy and log."""
+
+
+SEED_LIMIT = 2**32  # every program's seeds: [0, 2^32), what evaluate.py and sim2sim.py took
 
 
 def flag(name: str) -> str:
@@ -94,19 +106,133 @@ def check_warp(terrain: Optional[str] = None) -> None:
                         "contact buffer has no env axis); choose flat or one tile type")
 
 
-def check_run_name(run_name: str) -> None:
-    """A run name is one folder under runs/: not empty, no path separators, not . or .."""
+def check_seed(value: int, name: str = "seed") -> None:
+    """One seed rule in every program: [0, 2^32). A negative training seed made runs that
+    evaluate.py refused, and 2^64 overflowed inside JAX after args.json was written."""
+    if not 0 <= value < SEED_LIMIT:
+        raise UserError(f"{flag(name)}: must be in [0, 2^32), got {value}")
+
+
+def check_run_name(run_name: str, option: str = "--run-name") -> None:
+    """A run (or experiment) name is one folder under runs/ and a part of log lines: not empty,
+    no path separators, not . or .., printable (a newline splits a line) and UTF-8 text (bytes
+    that are not arrive as surrogates, which failed at the first print). option: the flag the
+    name came from, for the message (--exp-name for a default run name)."""
+    shown = ascii(run_name)
     if (not run_name or run_name in (".", "..") or "/" in run_name or "\\" in run_name
             or "\0" in run_name):
-        raise UserError(f"--run-name: must be one folder name under runs/, got {run_name!r}")
-    if len(run_name.encode()) > 200:
-        raise UserError(f"--run-name: too long ({len(run_name.encode())} bytes; at most 200)")
+        raise UserError(f"{option}: must be one folder name under runs/, got {shown}")
+    try:
+        size = len(run_name.encode("utf-8"))
+    except UnicodeEncodeError:
+        raise UserError(f"{option}: is not valid UTF-8 text, got {shown}") from None
+    if not run_name.isprintable():
+        raise UserError(f"{option}: must be printable (no newline, tab or control "
+                        f"characters), got {shown}")
+    if size > 200:
+        raise UserError(f"{option}: too long ({size} bytes; at most 200)")
 
 
-def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None) -> int:
+def check_names(args, derived_run_name: Callable[[], str]) -> None:
+    """--exp-name, then --run-name (derived_run_name() where none was given), each error
+    naming the flag the user gave."""
+    check_run_name(args.exp_name, "--exp-name")
+    option = "--run-name" if args.run_name is not None else "--exp-name"
+    if args.run_name is None:
+        args.run_name = derived_run_name()
+    check_run_name(args.run_name, option)
+
+
+def check_processes(args) -> None:
+    """The multi-host flags, complete and consistent before any work: --num-processes or
+    --process-id without a coordinator ran as one process, silently."""
+    process_settings(args.coordinator_address, args.num_processes, args.process_id)
+
+
+def process_settings(coordinator_address: Optional[str], num_processes: Optional[int],
+                     process_id: Optional[int]):
+    """(address, num_processes, process_id), each falling back to $JAX_COORDINATOR_ADDRESS,
+    $JAX_NUM_PROCESSES, $JAX_PROCESS_ID; None without a coordinator. UserError where they
+    do not make a whole."""
+    address = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address is None:
+        for name, value in (("num_processes", num_processes), ("process_id", process_id)):
+            if value is not None:
+                raise UserError(f"{flag(name)}: needs --coordinator-address (or "
+                                "$JAX_COORDINATOR_ADDRESS), the host:port of process 0")
+        return None
+    try:
+        num_processes = num_processes or int(os.environ.get("JAX_NUM_PROCESSES", "0"))
+        if process_id is None:
+            process_id = int(os.environ.get("JAX_PROCESS_ID", "-1"))
+    except ValueError:
+        raise UserError("$JAX_NUM_PROCESSES and $JAX_PROCESS_ID must be integers") from None
+    if num_processes < 1 or not 0 <= process_id < num_processes:
+        raise UserError("--coordinator-address needs --num-processes >= 1 and --process-id in "
+                        f"[0, num_processes), got {num_processes} and {process_id}")
+    return address, num_processes, process_id
+
+
+def check_episode_length(args, name: str, control_dt: float) -> None:
+    """An episode of at least one control step (0.001 s made episodes of zero steps)."""
+    value = getattr(args, name)
+    if not value >= control_dt:
+        raise UserError(f"{flag(name)}: must be at least one control step ({control_dt:g} s), "
+                        f"got {value}")
+
+
+def check_command(command, config, option: str) -> None:
+    """A velocity command (vx, vy, yaw rate; trailing entries may be left out) inside the
+    ranges the env draws its commands from: a policy never saw anything else, and 100 m/s
+    is no command a robot can follow."""
+    ranges = (("vx", config.lin_vel_x, "m/s"), ("vy", config.lin_vel_y, "m/s"),
+              ("yaw rate", config.ang_vel_yaw, "rad/s"))
+    for value, (what, (low, high), unit) in zip(command, ranges):
+        if not low <= value <= high:
+            raise UserError(f"{option}: {what} {value:g} {unit} is outside the env's command "
+                            f"range [{low:g}, {high:g}] {unit}")
+
+
+def check_variant(args, variants: dict, fields: tuple, given: Iterable[str] = ()) -> None:
+    """--variant sets fields (variants[name], in order); a field given another value is a
+    contradiction, refused rather than silently overridden. given: the fields the command line
+    named (run_cli finds them); in-process callers are checked against the dataclass defaults,
+    so there only a value other than the default can be told from one not given."""
+    check_choice(args.variant, variants, "variant", "variant")
+    defaults = type(args)()
+
+    def shown(value):
+        return {True: "on", False: "off"}.get(value, value)
+
+    for name, value in zip(fields, variants[args.variant]):
+        chosen = getattr(args, name)
+        if chosen != value and (name in given or chosen != getattr(defaults, name)):
+            raise UserError(f"{flag(name)}: {shown(chosen)} contradicts --variant "
+                            f"{args.variant}, which sets it {shown(value)}; give one of the two")
+        setattr(args, name, value)
+
+
+def fields_given(args_type, argv: Optional[list[str]], parsed, names: Iterable[str]) -> set:
+    """Which of the fields names the command line sets: argv parsed again with those
+    defaults changed (a string to a value no flag gives, a bool flipped); a field that keeps
+    its value was given. parsed: argv parsed with the usual defaults."""
+    import tyro
+
+    names = tuple(names)
+    defaults = args_type()
+    changed = {name: (not getattr(defaults, name)) if isinstance(getattr(defaults, name), bool)
+               else "\0not given" for name in names}
+    moved = tyro.cli(args_type, args=argv, default=dataclasses.replace(defaults, **changed))
+    return {name for name in names if getattr(parsed, name) == getattr(moved, name)}
+
+
+def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None,
+            variants: Optional[tuple[dict, tuple]] = None) -> int:
     """Parses argv (default sys.argv[1:]) into args_type with tyro and runs main(args). A
     UserError is one stderr line and exit code 2; a FloatingPointError (the NaN stop) one line
-    and exit code 1. tyro's own parse errors keep tyro's format, with exit code 2.
+    and exit code 1; a SaveError (an output that could not be written) one line and exit code
+    3. tyro's own parse errors keep tyro's format, with exit code 2. variants: (VARIANTS, the
+    fields a variant sets), for check_variant with the fields argv names.
 
     With --resume, argv is parsed again with the checkpoint's arguments as the defaults, so
     that a flag not given keeps the checkpoint's value: `--resume FILE` alone continues the run
@@ -115,6 +241,9 @@ def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None) -> int:
 
     args = tyro.cli(args_type, args=argv)
     try:
+        if variants is not None and args.variant is not None:
+            check_variant(dataclasses.replace(args), *variants,
+                          given=fields_given(args_type, argv, args, variants[1]))
         if getattr(args, "resume", None):
             stored = read_checkpoint_args(args.resume, args_type)
             args = tyro.cli(args_type, args=argv,
@@ -126,6 +255,9 @@ def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None) -> int:
     except FloatingPointError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except SaveError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
     return 0
 
 
@@ -143,15 +275,10 @@ def connect_processes(coordinator_address: Optional[str], num_processes: Optiona
     argument falls back to $JAX_COORDINATOR_ADDRESS, $JAX_NUM_PROCESSES, $JAX_PROCESS_ID."""
     import jax
 
-    address = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS")
-    if address is None:
+    settings = process_settings(coordinator_address, num_processes, process_id)
+    if settings is None:
         return
-    num_processes = num_processes or int(os.environ.get("JAX_NUM_PROCESSES", "0"))
-    if process_id is None:
-        process_id = int(os.environ.get("JAX_PROCESS_ID", "-1"))
-    if num_processes < 1 or not 0 <= process_id < num_processes:
-        raise UserError("--coordinator-address needs --num-processes >= 1 and --process-id in "
-                        f"[0, num_processes), got {num_processes} and {process_id}")
+    address, num_processes, process_id = settings
     jax.distributed.initialize(coordinator_address=address, num_processes=num_processes,
                                process_id=process_id)
 
@@ -171,6 +298,33 @@ def make_mesh(num_devices: int, num_envs: int, impl: str = "jax"):
         raise UserError(f"--impl warp: runs on one device for now ({count} requested); "
                         "add --num-devices 1")
     return Mesh(np.array(devices[:count]), ("envs",))
+
+
+def free_memory(device) -> tuple[int, str]:
+    """(bytes free, where) for a run's arrays: the device's free memory on an accelerator,
+    else the host's MemAvailable."""
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get("bytes_in_use", 0), f"on {device.device_kind}"
+    with open("/proc/meminfo") as f:
+        for line in f:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024, "in host memory"
+    return math.inf, "in host memory"
+
+
+def check_memory(devices, num_envs: int, rollout_length: int, floats_per_step: int) -> None:
+    """Refuses a run whose rollout cannot fit, before any env is built: --num-envs 1e8 hung at
+    0% CPU for 10 minutes. The estimate is a lower bound, the rollout's float32 buffers alone
+    (num_envs x rollout_length x floats_per_step, each of the devices holding its share); XLA
+    needs them and more, so a refused run could never have run."""
+    devices = list(devices)
+    estimate = 4 * num_envs * rollout_length * floats_per_step / len(devices)
+    free, where = free_memory(devices[0])
+    if estimate > free:
+        raise UserError(f"--num-envs: {num_envs} envs x {rollout_length} steps need at least "
+                        f"{estimate / 2**30:,.1f} GiB per device for the rollout alone; "
+                        f"{free / 2**30:,.1f} GiB is free {where}")
 
 
 def state_sharding(state_shapes, mesh, per_env: Iterable[str]):
@@ -235,27 +389,92 @@ def flatten_with_names(tree) -> dict:
             for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+TEMPORARY_MARK = ".tmp-"  # in a temporary file's name: {path}.tmp-{pid}
+NPZ_MAX_ENTRIES = 4096  # a checkpoint holds a few hundred arrays
+NPY_HEADER_BYTES = 4096  # an entry's .npy header, at most, beyond its data
+
+
+def write_atomically(path: str, write: Callable) -> None:
+    """write(f) into a temporary file of this process (two processes on one folder wrote the
+    same one), flushed to disk, then renamed over path: a kill at any instant leaves the old
+    file or the new one, whole. On any error (a full disk, a signal) the partial file is
+    deleted and the error raised with path as its filename."""
+    tmp = path + TEMPORARY_MARK + str(os.getpid())
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        if isinstance(error, OSError) and error.filename is None:
+            error.filename = path
+        raise
+
+
+def remove_temporaries(folder: str) -> list[str]:
+    """Deletes the temporary files a killed process left in folder (this code's
+    *.tmp-{pid}, and the earlier code's *.tmp.npz); called with the folder's lock held, so
+    no other process is writing them. Returns their names."""
+    left = sorted(name for name in os.listdir(folder)
+                  if TEMPORARY_MARK in name or name.endswith(".tmp.npz"))
+    for name in left:
+        with contextlib.suppress(OSError):
+            os.remove(os.path.join(folder, name))
+    return left
+
+
 def write_npz(path: str, arrays: dict, meta: Optional[dict] = None):
-    """Plain arrays (and meta as a JSON string in "__meta__") in one .npz, no pickle, written to
-    a temporary file and then renamed, so that a run killed while saving keeps its previous
-    file. Only the main process writes."""
+    """Plain arrays (and meta as a JSON string in "__meta__") in one .npz, no pickle, written
+    atomically (write_atomically). Only the main process writes."""
     if not is_main_process():
         return
     if meta is not None:
         arrays = {**arrays, "__meta__": np.array(json.dumps(meta))}
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    write_atomically(path, lambda f: np.savez(f, **arrays))
 
 
-def read_npz(path: str, what: str = "--resume") -> dict:
+def npz_directory(path: str, what: str, kind: str = "checkpoint",
+                  error: type = UserError) -> dict:
+    """{entry name: declared bytes} from an .npz's zip directory, nothing decompressed; a
+    file with more than NPZ_MAX_ENTRIES entries is refused (error(message), message starting
+    with what)."""
     if not os.path.isfile(path):
-        raise UserError(f"{what}: no checkpoint at {path}")
+        raise error(f"{what}: no {kind} at {path}")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            infos = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError):
+        raise error(f"{what}: {path} is not a {kind} written by this script") from None
+    if len(infos) > NPZ_MAX_ENTRIES:
+        raise error(f"{what}: {path} has {len(infos)} entries (at most {NPZ_MAX_ENTRIES}); "
+                    f"not a {kind} written by this script")
+    return {info.filename.removesuffix(".npy"): info.file_size for info in infos}
+
+
+def read_npz(path: str, what: str = "--resume", names: Optional[Iterable[str]] = None,
+             max_bytes: Optional[dict] = None) -> dict:
+    """The entries names (default all) of the .npz at path, each read once; names it lacks are
+    left out. max_bytes: {name: the most data bytes its entry may declare}; a larger one (a
+    zip bomb: 2 GiB of zeros in a 2 MB file) is refused before it is decompressed. Entries
+    not asked for are never read."""
+    directory = npz_directory(path, what)
+    names = list(directory) if names is None else [n for n in names if n in directory]
+    for name in names:
+        limit = (max_bytes or {}).get(name)
+        if limit is not None and directory[name] > limit + NPY_HEADER_BYTES:
+            raise UserError(f"{what}: {path}: entry {name!r} declares {directory[name]:,} bytes, "
+                            f"more than its expected {limit:,}; not a checkpoint of this run")
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+            return {name: data[name] for name in names}
     except Exception:  # a truncated or foreign file
         raise UserError(f"{what}: {path} is not a checkpoint written by this script") from None
+
+
+ARGS_MAX_BYTES = 1 << 20  # the JSON of a run's arguments, a few kB
 
 
 def save_checkpoint(path: str, state, args):
@@ -267,14 +486,16 @@ def save_checkpoint(path: str, state, args):
 
 
 def load_checkpoint(path: str, template):
-    """The template's leaves from a checkpoint as numpy arrays, every name and shape checked."""
+    """The template's leaves from a checkpoint as numpy arrays, every name and shape checked;
+    only those entries are read, each bounded by its leaf's size."""
     import jax
 
-    stored = read_npz(path)
     paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    names = [jax.tree_util.keystr(key_path) for key_path, _ in paths]
+    stored = read_npz(path, names=names, max_bytes={
+        name: 8 * math.prod(np.shape(leaf)) for name, (_, leaf) in zip(names, paths)})
     leaves = []
-    for key_path, leaf in paths:
-        name = jax.tree_util.keystr(key_path)
+    for name, (_, leaf) in zip(names, paths):
         if name not in stored or stored[name].shape != np.shape(leaf):
             raise UserError(f"--resume: {path} does not match this run's configuration "
                             f"(entry {name!r} missing or of another shape)")
@@ -287,8 +508,9 @@ def load_checkpoint(path: str, template):
 
 
 def read_checkpoint_args(path: str, args_type):
-    """The Args a checkpoint's run was started with (lists back to tuples)."""
-    stored = read_npz(path)
+    """The Args a checkpoint's run was started with (lists back to tuples); only its
+    "__args__" entry is read."""
+    stored = read_npz(path, names=["__args__"], max_bytes={"__args__": ARGS_MAX_BYTES})
     try:
         values = json.loads(str(stored["__args__"]))
         return args_type(**{k: tuple(v) if isinstance(v, list) else v
@@ -297,11 +519,25 @@ def read_checkpoint_args(path: str, args_type):
         raise UserError(f"--resume: {path} is not a checkpoint written by this script") from None
 
 
+def checkpoint_iteration(path: str, iterations: int) -> Optional[int]:
+    """The iteration a checkpoint holds, checked in [0, iterations] (its run's --iterations);
+    None for a file without one (load_checkpoint then refuses it)."""
+    stored = read_npz(path, names=[".iteration"], max_bytes={".iteration": 8})
+    if ".iteration" not in stored:
+        return None
+    value = stored[".iteration"]
+    if value.shape != () or value.dtype.kind not in "iu" or not 0 <= int(value) <= iterations:
+        raise UserError(f"--resume: {path}: its iteration {value.tolist()} is not in [0, "
+                        f"{iterations}] (its run's --iterations); not a checkpoint of this run")
+    return int(value)
+
+
 def resumed_args(args, args_type, changeable: Iterable[str]):
     """The checkpoint's run, continued: its arguments, with only the fields in changeable
     (for example iterations, devices) taken from this command line. Any other flag set here to
     a value that differs from both its default and the checkpoint's is an error rather than
-    silently ignored: a resumed run keeps the settings it was trained with."""
+    silently ignored: a resumed run keeps the settings it was trained with. --iterations below
+    the checkpoint's iteration is refused (it reported the run done, with nothing written)."""
     changeable = set(changeable) | {"resume"}
     stored = read_checkpoint_args(args.resume, args_type)
     defaults = args_type()
@@ -313,29 +549,144 @@ def resumed_args(args, args_type, changeable: Iterable[str]):
                 f"--resume: {flag(name)} {given} differs from the checkpoint's {kept}; a resumed "
                 f"run keeps its settings (only {', '.join(flag(n) for n in sorted(changeable))}"
                 " may change): start a new run to change it")
-    return dataclasses.replace(stored, **{name: getattr(args, name) for name in changeable})
+    resumed = dataclasses.replace(stored, **{name: getattr(args, name) for name in changeable})
+    iteration = checkpoint_iteration(args.resume, stored.iterations)
+    if iteration is not None and isinstance(resumed.iterations, int) and (
+            resumed.iterations < iteration):
+        raise UserError(f"--iterations: {resumed.iterations} is below the checkpoint's "
+                        f"iteration {iteration}; give {iteration} or more")
+    return resumed
 
 
-def prepare_run_dir(run_name: str, args, resuming: bool) -> str:
-    """runs/{run_name}, created, with args.json (kept as written at the run's start when
-    resuming). Refuses a location that cannot be written, before any work."""
-    check_run_name(run_name)
-    run_dir = os.path.join("runs", run_name)
+# ---------------------------------------------------------------------------------------------
+# Run folders: one run each, held by a lock while it runs
+# ---------------------------------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+RUN_OUTPUTS = ("checkpoint.npz", "policy.npz", "attacker.npz")
+
+
+def held_run(run_dir: str) -> Optional[str]:
+    """The file that shows a run worked in run_dir, or None (an args.json alone is a run that
+    stopped before its first iteration: nothing of it is lost by starting again)."""
+    for name in RUN_OUTPUTS:
+        if os.path.isfile(os.path.join(run_dir, name)):
+            return name
+    log = os.path.join(run_dir, "metrics.jsonl")
+    return "metrics.jsonl" if os.path.isfile(log) and os.path.getsize(log) > 0 else None
+
+
+def take_lock(run_dir: str, option: str, report: Callable) -> int:
+    """An exclusive flock on run_dir/.lock, which holds the owner's pid. The kernel drops the
+    lock when its process dies, however it dies, so a pid left in the file by a killed run is
+    recognised (the lock is free) and taken over; a live owner's lock refuses this process."""
+    path = os.path.join(run_dir, LOCK_NAME)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise UserError(f"{option}: {run_dir} is in use by process {owner} (it holds {path}); "
+                        "wait for it to end or choose another --run-name") from None
+    previous = os.pread(fd, 32, 0).decode(errors="replace").strip()
+    if previous:
+        report(f"note: {path} was left by process {previous}, which no longer runs; taken over",
+               flush=True)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError:
+        release_lock(fd)
+        raise
+    return fd
+
+
+def release_lock(fd: int) -> None:
+    """Empties the lock file (a clean end leaves no pid) and unlocks it. The file stays: one
+    deleted while another process waits on it would let two processes hold two locks."""
+    with contextlib.suppress(OSError):
+        os.ftruncate(fd, 0)
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+
+
+@contextlib.contextmanager
+def run_folder(args, resume: Optional[str] = None, start_over: bool = False,
+               report: Callable = print):
+    """The run's folder, locked for the with block: runs/{args.run_name} for a new run, the
+    checkpoint's own folder on --resume (from anywhere). A new run is refused a folder that
+    holds a run (held_run) unless start_over, which moves that folder aside to
+    {folder}.old-{time}; a second process is refused while the first runs. Under the lock the
+    temporary files of killed processes are deleted, and args.json is written atomically
+    (kept as written at the run's start when resuming). Refuses a location that cannot be
+    written, before any work; only the main process touches files."""
+    option = "--resume" if resume else "--run-name"
+    run_dir = (os.path.dirname(resume) or ".") if resume else os.path.join("runs", args.run_name)
     if not is_main_process():
-        return run_dir
+        yield run_dir
+        return
     problem = output_problem(run_dir, folder=True)
     if problem:
-        raise UserError(f"--run-name: cannot write to {run_dir}: {problem}")
+        raise UserError(f"{option}: cannot write to {run_dir}: {problem}")
+    lock = None
     try:
-        os.makedirs(run_dir, exist_ok=True)
-        args_path = os.path.join(run_dir, "args.json")
-        if not (resuming and os.path.exists(args_path)):
-            with open(args_path, "w") as f:
-                json.dump(dataclasses.asdict(args), f, indent=2)
-    except OSError as error:  # what the check cannot see (a full disk, a race)
-        raise UserError(f"--run-name: cannot write to {run_dir}: "
-                        f"{error.strerror or error}") from None
-    return run_dir
+        try:
+            os.makedirs(run_dir, exist_ok=True)
+            lock = take_lock(run_dir, option, report)
+            found = None if resume else held_run(run_dir)
+            if found and start_over:
+                aside = f"{run_dir}.old-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+                os.rename(run_dir, aside)  # the held lock moves with it
+                release_lock(lock)
+                lock = None
+                os.makedirs(run_dir)
+                lock = take_lock(run_dir, option, report)
+                report(f"--start-over: the earlier run in {run_dir} moved to {aside}", flush=True)
+            elif found:
+                raise UserError(
+                    f"--run-name: {run_dir} already holds a run ({found}); continue it with "
+                    f"--resume {os.path.join(run_dir, 'checkpoint.npz')}, start it again with "
+                    "--start-over (moves it aside), or choose another --run-name")
+            left = remove_temporaries(run_dir)
+            if left:
+                report(f"note: removed {', '.join(left)} left in {run_dir} by a killed run",
+                       flush=True)
+            args_path = os.path.join(run_dir, "args.json")
+            if not (resume and os.path.exists(args_path)):
+                text = json.dumps(dataclasses.asdict(args), indent=2).encode()
+                write_atomically(args_path, lambda f: f.write(text))
+        except OSError as error:  # what the check cannot see (a full disk, a race)
+            raise UserError(f"{option}: cannot write to {run_dir}: "
+                            f"{error.strerror or error}") from None
+        yield run_dir
+    finally:
+        if lock is not None:
+            release_lock(lock)
+
+
+def open_log(run_dir: str, iteration: int):
+    """run_dir/metrics.jsonl opened for appending, first cut back to the lines of iterations
+    1..iteration (the checkpoint the run continues from; 0 for a new run): a run resumed after
+    a kill logs the iterations after its checkpoint again, and each must appear once. A line
+    torn by a kill is dropped; of two lines of one iteration (a log from before this cut), the
+    later is kept. The cut is atomic (write_atomically)."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            lines = f.readlines()
+        kept = {}
+        for line in lines:
+            try:
+                number = json.loads(line)["iteration"]
+            except (ValueError, KeyError, TypeError):
+                continue
+            if isinstance(number, int) and 1 <= number <= iteration:
+                kept[number] = line.rstrip(b"\n") + b"\n"
+        cut = [kept[number] for number in sorted(kept)]
+        if cut != lines:
+            write_atomically(path, lambda f: f.writelines(cut))
+    return open(path, "a")
 
 
 def output_problem(path: str, folder: bool) -> Optional[str]:
@@ -440,13 +791,33 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
                report: Callable = print):
     """Calls state, metrics = step(state) until state.iteration reaches iterations; logs every
     iteration with its env steps and timings, saves every save_every iterations and at the end,
-    and stops on a NaN (FloatingPointError, the last good checkpoint kept) or on a signal
+    and stops on a NaN (FloatingPointError, the last good checkpoint kept), on an output that
+    cannot be written (SaveError naming the file and the last good checkpoint) or on a signal
     (SignalStop: at once while the first iteration compiles, after the running one and saved
-    later). Returns (state, the last iteration's metrics, whether a signal stopped it)."""
+    later). A resumed run saves first, so that its folder's policy (or attacker) file is the
+    checkpoint's again before anything else happens. Returns (state, the last iteration's
+    metrics, whether a signal stopped it)."""
     import jax
 
     metrics, stopped = {}, False
     start_iteration = int(state.iteration)
+    saved = [start_iteration] if start_iteration else []  # a resumed run's checkpoint
+
+    def last_good() -> str:
+        if not saved:
+            return "no checkpoint was written yet"
+        return f"the last good checkpoint is {checkpoint_path}, iteration {saved[-1]}"
+
+    def writing(write: Callable, *arguments):
+        try:
+            write(*arguments)
+        except OSError as error:
+            raise SaveError(f"cannot write {error.filename or 'the run folder'}: "
+                            f"{error.strerror or error} (errno {error.errno}); stopped, "
+                            f"{last_good()}") from None
+
+    if start_iteration:  # a kill between a save's two files left the second one behind
+        writing(save, state)
     with SignalStop(report) as stop:
         while int(state.iteration) < iterations and not (stopped := stop.requested()):
             started = time.time()
@@ -464,11 +835,12 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
             if iteration == start_iteration + 1:
                 report(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
                 stop.arm()  # from now on a signal saves and stops after the running iteration
-            log(iteration, metrics)
+            writing(log, iteration, metrics)
             if iteration % save_every == 0 or iteration == iterations:
-                save(state)
+                writing(save, state)
+                saved.append(iteration)
     if stopped:
-        save(state)
+        writing(save, state)
         report(f"stopped by signal {stop.signal} at iteration {int(state.iteration)}; "
                f"checkpoint saved to {checkpoint_path}", flush=True)
     return state, metrics, stopped

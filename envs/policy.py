@@ -24,6 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 NORMALISER_CLIP = 10.0  # the scripts' RunningStats.normalise clip
+# np.savez stores entries uncompressed: an entry's bytes are within the file's size. Up to this
+# factor leaves room for a file compressed elsewhere (np.savez_compressed).
+MAX_EXPANSION = 16
+ACTIONS = {"aliengo": 12, "a1_biped": 12}  # joint targets of each robot's policy
 _DENSE = re.compile(r"\['Dense_(\d+)'\]\['(kernel|bias)'\]$")
 
 
@@ -79,20 +83,32 @@ def mlp_forward(layers, x, xp=jnp):
     return x
 
 
-def _read(path: str, what: str) -> dict:
-    """Every array of the .npz at path; PolicyFileError naming the file unless it is a zip of
-    plain (non-object) arrays. np.load runs with allow_pickle=False: pickled entries are refused,
-    as a file from elsewhere could run code when unpickled."""
+def _read(path: str, what: str, wanted) -> dict:
+    """The arrays of the .npz at path whose names wanted(name) accepts, each read once (other
+    entries are never decompressed); PolicyFileError naming the file unless it is a zip of
+    plain (non-object) arrays whose entries declare no more bytes than the file could hold
+    uncompressed (an extra 2 GiB entry of zeros in a 2 MB file took 2.3 GB to read). np.load
+    runs with allow_pickle=False: pickled entries are refused, as a file from elsewhere could
+    run code when unpickled."""
     if not os.path.exists(path):
         raise PolicyFileError(f"no {what} file at {path}")
     if not os.path.isfile(path):
         raise PolicyFileError(f"{path} is a folder, not a {what} file")
     if not zipfile.is_zipfile(path):
         raise PolicyFileError(f"{path} is not a {what} file (not a .npz archive)")
+    import run_utils  # the zip directory's bounds, shared with the checkpoint reader
+
+    directory = run_utils.npz_directory(path, path, f"{what} file", PolicyFileError)
+    limit = MAX_EXPANSION * os.path.getsize(path) + run_utils.NPY_HEADER_BYTES
+    for key, size in directory.items():
+        if wanted(key) and size > limit:
+            raise PolicyFileError(f"{path}: entry {key!r} declares {size:,} bytes, more than "
+                                  f"{MAX_EXPANSION}x the file's {os.path.getsize(path):,} "
+                                  f"(not written by this code; not read)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {}
-            for key in data.files:
+            for key in filter(wanted, data.files):
                 try:
                     arrays[key] = data[key]
                 except ValueError as error:
@@ -169,7 +185,11 @@ def _meta(arrays: dict, path: str, what: str) -> dict:
 
 
 def _load(path: str, prefix: str, mean_key: str, var_key: str, what: str) -> MLPFile:
-    arrays = _read(path, what)
+    def wanted(key):
+        return (key in (mean_key, var_key, "__meta__") or key.startswith(prefix)
+                or (prefix == "actor" and key.startswith("estimator")))
+
+    arrays = _read(path, what, wanted)
     meta = _meta(arrays, path, what)
     layers = _mlp(arrays, prefix, path, what)
     estimator = ()
@@ -197,11 +217,45 @@ def _load(path: str, prefix: str, mean_key: str, var_key: str, what: str) -> MLP
     return mlp
 
 
+def observation_layout(robot: str, history_length: int) -> str:
+    """The signature of a policy's inputs and outputs, stored as __meta__["layout"]: both
+    robots map 6 x 45 = 270 observations to 12 actions, so only this tells a biped policy from
+    an Aliengo one (joint order, default pose and command meaning differ)."""
+    from envs.legged import PROPRIO_SIZE
+
+    return (f"{robot}: {history_length} x {PROPRIO_SIZE} proprioceptive frames "
+            f"(envs/legged.py proprio_frame) -> {ACTIONS[robot]} joint targets")
+
+
+def check_layout(policy: MLPFile, path: str) -> None:
+    """A file with a layout signature: it must be its robot's, and the network's sizes its
+    sizes. A file without one (written before the signature) is checked by its readers
+    against the env its robot names, by size."""
+    layout, robot = policy.meta.get("layout"), policy.meta["robot"]
+    if layout is None:
+        return
+    history = policy.meta.get("history_length")
+    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+        raise PolicyFileError(f"{path}: __meta__ history_length must be a positive integer, "
+                              f"got {history!r}")
+    if layout != observation_layout(robot, history):
+        owners = [other for other in ACTIONS if layout == observation_layout(other, history)]
+        whose = f"the {owners[0]}'s" if owners else f"unknown ({layout!r})"
+        raise PolicyFileError(f"{path}: __meta__ names robot {robot!r}, but its observation "
+                              f"layout is {whose}; not read")
+    from envs.legged import PROPRIO_SIZE
+
+    if (policy.input_size, policy.output_size) != (history * PROPRIO_SIZE, ACTIONS[robot]):
+        raise PolicyFileError(f"{path}: the network maps {policy.input_size} inputs to "
+                              f"{policy.output_size} actions, its layout {layout!r}")
+
+
 def load_policy(path: str) -> MLPFile:
     """A `policy.npz` written by hinf_ppo_aliengo.py or hinf_ppo_a1_biped.py."""
     policy = _load(path, "actor", "obs_mean", "obs_var", "policy")
-    if policy.meta.get("robot") not in ("aliengo", "a1_biped"):
+    if policy.meta.get("robot") not in ACTIONS:
         raise PolicyFileError(f"{path}: unknown robot {policy.meta.get('robot')!r} in __meta__")
+    check_layout(policy, path)
     return policy
 
 
@@ -235,7 +289,6 @@ def save_attacker(path: str, disturber_params: dict, privileged_mean, privileged
         arrays["disturber" + jax.tree_util.keystr(key_path)] = np.asarray(leaf)
     arrays["privileged_mean"] = np.asarray(privileged_mean)
     arrays["privileged_var"] = np.asarray(privileged_var)
-    arrays["__meta__"] = np.array(json.dumps(meta))
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    import run_utils  # the training scripts' atomic, per-process temporary write
+
+    run_utils.write_npz(path, arrays, meta)

@@ -29,6 +29,7 @@ import shutil
 import subprocess
 import sys
 import warnings
+import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -135,7 +136,17 @@ def bad_policies(good: dict) -> dict:
                      "do not chain"),
         "negative_var": (changed(good, obs_var=-np.ones(OBS_SIZE, np.float32)),
                          "negative variances"),
+        # a biped policy labelled aliengo: both map 270 observations to 12 actions
+        "biped_layout": (changed(good, meta=np.array(json.dumps(policy_meta(
+            layout=biped_layout())))), "but its observation layout is the a1_biped's"),
+        "zip_bomb": ("bomb", "declares 134,217,728 bytes"),  # obs_mean: 128 MiB of zeros
     }
+
+
+def biped_layout() -> str:
+    from envs.policy import observation_layout  # imports JAX: not at collection
+
+    return observation_layout("a1_biped", 6)
 
 
 def write_file(path: str, content, good: dict) -> str:
@@ -150,6 +161,12 @@ def write_file(path: str, content, good: dict) -> str:
         data = open(path, "rb").read()
         with open(path, "wb") as f:
             f.write(data[: len(data) // 2])
+    elif content == "bomb":  # the good file with obs_mean a deflated 128 MiB of zeros
+        np.savez(path, **{k: v for k, v in good.items() if k != "obs_mean"})
+        with zipfile.ZipFile(path, "a", zipfile.ZIP_DEFLATED) as archive:
+            with archive.open("obs_mean.npy", "w", force_zip64=True) as entry:
+                for _ in range(128):  # never parsed: refused by its declared size
+                    entry.write(bytes(1 << 20))
     elif content == "corrupt":  # a zip whose members' bytes are damaged (CRC errors)
         np.savez(path, **good)
         data = bytearray(open(path, "rb").read())
@@ -222,6 +239,11 @@ def files(tmp_path_factory):
                        "meta_history_5": policy_meta(history_length=5),
                        "meta_bad_dt": policy_meta(control_dt="fast")}.items():
         np.savez(root / "bad" / f"{name}.npz", **changed(export_only, meta=np.array(json.dumps(meta))))
+    (root / "checkpoints").mkdir()
+    for name, iteration in (("iteration_minus", -1000000), ("four", 4)):
+        started = {"iterations": 4, "num_envs": 8, "run_name": "four"}
+        np.savez(root / "checkpoints" / f"{name}.npz", **{
+            ".iteration": np.int32(iteration), "__args__": np.array(json.dumps(started))})
     (root / "work").mkdir()
     return root
 
@@ -255,6 +277,8 @@ def evaluate_cases() -> dict:
                  ("seeds", "-3", "--seeds: must be >= 1"),
                  ("seed", "-1", "--seed: must be in [0, 2^32)"),
                  ("seed", str(2**32), "--seed: must be in [0, 2^32)"),
+                 ("command-vx", "100", "--command-vx: vx 100 m/s is outside the env's command "
+                                       "range [-1, 1] m/s"),
                  ("protocol", "gentle", "--protocol: unknown protocol"),
                  ("axis", "z", "--axis"),
                  ("terrain", "lava", "--terrain: unknown terrain 'lava'"),
@@ -439,6 +463,29 @@ def training_cases() -> dict:
                 ("resume", ["{w}/missing.npz"], "--resume: no checkpoint at"),
                 ("resume", ["{f}/a_file.txt"], "is not a checkpoint written by this script"),
                 ("resume", ["{f}/good/policy.npz"], "is not a checkpoint written by this script"),
+                ("resume", ["{f}/checkpoints/iteration_minus.npz"],
+                 "its iteration -1000000 is not in [0, 4]"),
+                ("resume", ["{f}/checkpoints/four.npz", "--iterations", "2"],
+                 "--iterations: 2 is below the checkpoint's iteration 4"),
+                ("seed", ["-1"], "--seed: must be in [0, 2^32), got -1"),
+                ("seed", ["18446744073709551616"], "--seed: must be in [0, 2^32)"),
+                ("run-name", ["a\nb"], "--run-name: must be printable"),
+                ("run-name", ["a\udcff"], "--run-name: is not valid UTF-8 text"),
+                ("exp-name", ["a/b"], "--exp-name: must be one folder name under runs/"),
+                ("exp-name", ["x\ty"], "--exp-name: must be printable"),
+                ("episode-length-s", ["0.001"], "--episode-length-s: must be at least one "
+                                                "control step (0.02 s)"),
+                ("num-processes", ["2", "--process-id", "1"],
+                 "--num-processes: needs --coordinator-address"),
+                ("process-id", ["1"], "--process-id: needs --coordinator-address"),
+                ("num-envs", ["100000000"], "--num-envs: 100000000 envs x 100 steps need at "
+                                            "least"),
+                ("variant", ["baseline", "--disturber", "learned"],
+                 "--disturber: learned contradicts --variant baseline"),
+                ("variant", ["ours", "--disturber", "uniform"],
+                 "--disturber: uniform contradicts --variant ours"),
+                ("variant", ["baseline", "--hinf-loss"],
+                 "--hinf-loss: on contradicts --variant baseline"),
                 # tyro's own parse errors
                 ("num-envs", ["many"], TYRO), ("eta", ["high"], TYRO), ("bogus", ["1"], TYRO)]:
             cases[f"{prefix}-{flag}-{'_'.join(values)}"] = (program, [f"--{flag}", *values], words)
@@ -477,6 +524,13 @@ def attack_cases() -> dict:
                  ("critic-target", ["reward"], "--critic-target: unknown target 'reward'"),
                  ("force-magnitude", ["30"], "--force-magnitude: only with --disturber"),
                  ("command", ["nan", "0", "0"], "--command: must be finite numbers"),
+                 ("command", ["100", "0", "0"], "--command: vx 100 m/s is outside the env's "
+                                                "command range [-1, 1] m/s"),
+                 ("seed", ["-1"], "--seed: must be in [0, 2^32), got -1"),
+                 ("exp-name", ["a/b"], "--exp-name: must be one folder name under runs/"),
+                 ("run-name", ["a\nb"], "--run-name: must be printable"),
+                 ("episode-length-s", ["0.001"], "--episode-length-s: must be at least one "
+                                                 "control step"),
                  ("terrain", ["moon"], "--terrain: unknown terrain 'moon'"),
                  ("run-name", [".."], "--run-name: must be one folder name under runs/"),
                  ("resume", ["{w}/missing.npz"], "--resume: no checkpoint at"),
@@ -611,6 +665,7 @@ SCRIPT_CASES = [
     "aliengo-eta-nan",
     "aliengo-num-envs-many",
     "biped-run-name-..",
+    "aliengo-run-name-a_",  # invalid UTF-8 bytes in argv, as a shell passes them
     "attack-policy-nan_kernel",
     "evaluate-command-vx-nan",  # refused before evaluate.py's heavy imports
     "evaluate-policy-nan_kernel",  # after them
