@@ -194,12 +194,12 @@ class Args:
     advantage); dual descent keeps it in [0, lambda_max]"""
     alpha: float = 0.05
     """step size of lambda's dual gradient descent"""
-    hinf_gae_lambda: float = 0.0
-    """GAE's lambda for the cost inside the actor's H-infinity term. 0: the paper's per-step
-    h_t, whose one-step difference V_cost(s_t) - V_cost(s_t+1) carries V_cost's error at both
-    states (docs/reproduce_cpu/analysis/). Above 0 (a departure from the paper): the actor sees
-    eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) - A_cost (the cost's GAE), which is h_t at 0;
-    lambda's dual step keeps the per-step h_t"""
+    hinf_gae_lambda: float = 0.95
+    """GAE's lambda for the cost's temporal difference inside the actor's H-infinity term:
+    the actor sees eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) - A_cost,t (the cost's GAE), equal
+    to h_t in expectation for an exact V_cost but with far less of V_cost's error. 0: the
+    paper's literal one-step h_t. lambda's dual step always uses h_t (docs/paper-readings.md,
+    6)"""
     cost_gamma: float = 0.99
     """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
     cost_critic_learning_rate: Optional[float] = None

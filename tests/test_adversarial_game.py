@@ -142,7 +142,10 @@ def fall_and_time_out_rollout(script, rng, T=3, N=2):
 
 @TRAINING_SCRIPTS
 def test_a_fall_bootstraps_the_absorbing_maximum_cost_in_h_and_both_cost_targets(script):
-    args = script.validate(script.Args(cost_gamma=0.9, gae_lambda=0.8, num_devices=1))
+    # the paper's one-step term for the actor, so that it is h_t itself (the GAE form's fall:
+    # test_the_gae_term_carries_a_fall_to_the_steps_before_it)
+    args = script.validate(script.Args(cost_gamma=0.9, gae_lambda=0.8, num_devices=1,
+                                       hinf_gae_lambda=0.0))
     worst = script.worst_cost_to_go(args)
     assert worst == pytest.approx(1.5 / (1 - 0.9))  # C_max / (1 - gamma_2)
     T, N = 3, 2
@@ -187,6 +190,37 @@ def test_a_fall_bootstraps_the_absorbing_maximum_cost_in_h_and_both_cost_targets
     np.testing.assert_allclose(batch["disturber_advantage"],
                                (expected - expected.mean()) / (expected.std() + 1e-8),
                                rtol=1e-4, atol=1e-4)
+
+
+@TRAINING_SCRIPTS
+def test_the_gae_term_carries_a_fall_to_the_steps_before_it(script):
+    """With --hinf-gae-lambda > 0 the absorbing cost of a fall reaches the actor's term at the
+    steps that led to it, discounted by gamma_2 lambda per step, and stops at the episode end of
+    the env that timed out (its next episode's fall would not belong to it)."""
+    done, fell, cost, force_norm, cost_value, final_cost_value, _ = fall_and_time_out_rollout(
+        script, jax.random.PRNGKey(0))
+    args = script.Args(cost_gamma=0.9, hinf_gae_lambda=0.8)
+    worst = script.worst_cost_to_go(args)
+    _, next_cost_value = map(np.asarray, script.bootstrap_values(
+        np.ones_like(cost), final_cost_value, fell, worst))
+    zeros = np.zeros_like(cost)
+    tr = script.Transition(
+        obs=zeros, privileged_obs=zeros, action=zeros, log_prob=zeros, action_mean=zeros,
+        value=zeros, cost_value=cost_value, next_value=zeros, next_cost_value=next_cost_value,
+        reward=zeros, cost=cost, done=done, force_norm=force_norm, disturber_sample=zeros,
+        disturber_log_prob=zeros)
+    eta, discount = 0.7, 0.9 * 0.8
+    with_fall = np.asarray(script.hinf_term_gae(eta, tr, args))
+    # the same rollout with the fall's step bootstrapping its critic's value instead
+    no_fall = np.asarray(script.hinf_term_gae(eta, tr._replace(
+        next_cost_value=np.where(fell > 0, final_cost_value, next_cost_value)), args))
+    # env 0 falls at its step 2: V_cost(s_3) rises by jump, so delta_2 by gamma_2 jump, which
+    # reaches step t < 2 through the GAE weight (gamma_2 lambda)^(2 - t); at step 2 the term's
+    # -(1 - gamma_2) V_cost(s_3) adds the rest, -jump in all
+    jump = worst - final_cost_value[2, 0]
+    expected = [-(discount ** 2) * 0.9 * jump, -discount * 0.9 * jump, -jump]
+    np.testing.assert_allclose(with_fall[:, 0] - no_fall[:, 0], expected, rtol=1e-4)
+    np.testing.assert_allclose(with_fall[:, 1], no_fall[:, 1])  # env 1 never falls
 
 
 @pytest.mark.parametrize("critic_target", ["cost", "disturber-reward"])

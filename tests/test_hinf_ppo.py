@@ -225,14 +225,32 @@ def test_actor_sees_the_gae_term_while_lambda_keeps_the_per_step_h(script):
     zeros = jnp.zeros_like(tr.cost)
     tr = tr._replace(reward=zeros, value=zeros, next_value=zeros, obs=zeros, privileged_obs=zeros,
                      action=zeros, log_prob=zeros, action_mean=zeros)
-    base = dict(disturber="curriculum")
-    batch_0, h_0, _ = script.training_batch(script.Args(**base), tr, 2.0)
-    batch_g, h_g, _ = script.training_batch(script.Args(**base, hinf_gae_lambda=0.95), tr, 2.0)
+    batch_0, h_0, _ = script.training_batch(
+        script.Args(disturber="curriculum", hinf_gae_lambda=0.0), tr, 2.0)
+    batch_g, h_g, _ = script.training_batch(
+        script.Args(disturber="curriculum", hinf_gae_lambda=0.95), tr, 2.0)
     np.testing.assert_allclose(h_g, h_0)  # the dual step's raw h_t is unchanged
     np.testing.assert_allclose(batch_0["h"], script.normalise(h_0), rtol=1e-5, atol=1e-5)
     expected = script.normalise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
     np.testing.assert_allclose(batch_g["h"], expected, rtol=1e-5, atol=1e-5)
     assert not np.allclose(batch_g["h"], batch_0["h"], atol=0.1)
+
+
+def test_the_aliengo_actor_sees_the_gae_term_by_default():
+    """The Aliengo script's default actor term is the GAE form at 0.95 (docs/paper-readings.md,
+    6); the biped's stays the paper's one-step h_t until measured there."""
+    tr = cost_transitions(hp)
+    zeros = jnp.zeros_like(tr.cost)
+    tr = tr._replace(reward=zeros, value=zeros, next_value=zeros, obs=zeros, privileged_obs=zeros,
+                     action=zeros, log_prob=zeros, action_mean=zeros)
+    batch, h, _ = hp.training_batch(hp.Args(disturber="curriculum"), tr, 2.0)
+    gae_term = hp.hinf_term_gae(2.0, tr, hp.Args(hinf_gae_lambda=0.95))
+    np.testing.assert_allclose(batch["h"], hp.normalise(gae_term), rtol=1e-5, atol=1e-5)
+    batch_biped, h_biped, _ = hp_biped.training_batch(
+        hp_biped.Args(disturber="curriculum"), tr._replace(
+            obs=zeros, privileged_obs=zeros), 2.0)
+    np.testing.assert_allclose(batch_biped["h"], hp_biped.normalise(h_biped), rtol=1e-5,
+                               atol=1e-5)
 
 
 @pytest.mark.parametrize("script", [hp, hp_biped], ids=["aliengo", "a1-biped"])
