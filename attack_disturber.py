@@ -764,6 +764,7 @@ class Logger:
 
     def __init__(self, args: Args, run_dir: str, start_iteration: int = 0):
         self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.compiled = start_iteration + 1  # its time is mostly the compile's: no throughput
         self.file = run_utils.open_log(run_dir, start_iteration)
         self.wandb = None
         if args.track:
@@ -785,8 +786,9 @@ class Logger:
                 return format(value, spec) if value is not None else "-".center(
                     len(format(0.0, spec)))
 
+            sps = v("charts/steps_per_s" if iteration != self.compiled else "-", "7,.0f")
             print(f"it {iteration:4d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{v('charts/steps_per_s', '7,.0f')} sps | cost {v('charts/cost', '.3f')} | |d| "
+                  f"{sps} sps | cost {v('charts/cost', '.3f')} | |d| "
                   f"{v('hinf/force_N', '5.1f')} N"
                   + (f" (push {v('hinf/push_N', '4.1f')})" if "hinf/push_N" in metrics else "")
                   + f" | eta {v('hinf/eta', '.3f')} | policy return "
@@ -824,11 +826,15 @@ def save_attacker_file(path: str, attack_state: AttackState, args: Args, robot: 
 # What --resume may change: how long the attack goes on and how it logs; the rest is the
 # checkpoint's (run_utils.resumed_args refuses a different value).
 RESUME_CHANGEABLE = ("iterations", "log_every", "save_every", "track")
+# the CPU recipe (README.md), which a run on a machine without a GPU is pointed to
+CPU_FLAGS = ("--num-envs", "128", "--rollout-length", "24", "--iterations", "100", "--terrain",
+             "flat")
 
 
 def main(args: Args) -> dict:
     """Trains the attacker; returns the last iteration's metrics. Raises UserError for bad
     input."""
+    run_utils.use_compile_cache()
     if args.resume:  # a resumed run may run longer
         args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
     args = validate(args)
@@ -870,20 +876,24 @@ def main(args: Args) -> dict:
               f"{args.terrain if robot == 'aliengo' else 'flat'} num_envs={args.num_envs} "
               f"rollout={args.rollout_length} -> {run_dir}", flush=True)
         print(f"compiling the attack step and running iteration {int(attack_state.iteration) + 1}"
-              " (about a minute on a 2-core CPU at CPU sizes); Ctrl-C stops at once until it is "
-              "done", flush=True)
+              " (about a minute on a 2-core CPU at CPU sizes); Ctrl-C or SIGTERM stops at once "
+              "until it is done", flush=True)
         logger = Logger(args, run_dir, int(attack_state.iteration))
         try:
             attack_state, metrics, stopped = run_utils.train_loop(
                 lambda state: attack_step(state, frozen), attack_state,
                 iterations=args.iterations,
                 steps_per_iteration=args.num_envs * args.rollout_length, save=save,
-                log=logger.log, save_every=args.save_every, checkpoint_path=checkpoint_path)
+                log=logger.log, save_every=args.save_every, checkpoint_path=checkpoint_path,
+                cpu_command=run_utils.shlex.join(["python", "attack_disturber.py", "--policy",
+                                                  args.policy, *CPU_FLAGS]))
         finally:
             logger.close()
         if not stopped:
             print(f"done: {int(attack_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-                  f"attacker {attacker_path}", flush=True)
+                  f"attacker {attacker_path}; " + run_utils.next_steps(
+                      checkpoint_path, args.iterations, "--policy", args.policy, "--protocol",
+                      "attack", "--attacker", attacker_path), flush=True)
     if metrics:
         print(f"last iteration: cost {metrics['charts/cost']:.3f}, mean force "
               f"{metrics['hinf/force_N']:.1f} N, eta {metrics['hinf/eta']:.3f}, task reward "

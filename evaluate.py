@@ -28,6 +28,7 @@ import sys
 import time
 from typing import Optional
 
+import run_utils
 from run_utils import UserError, check_command, check_seed, output_problem
 
 if "--video" in sys.argv:  # MuJoCo picks its OpenGL backend when it is imported
@@ -78,12 +79,36 @@ class Args:
     randomise: bool = True
     """Table 3 domain randomisation per episode, as in training (--no-randomise: nominal robot)"""
     out_dir: Optional[str] = None
-    """output folder; default runs/eval__{protocol}__{terrain}"""
+    """output folder; default runs/eval__{policies' labels}__{protocol}__{terrain}"""
     video: bool = False
     """also render seed 0's episode of each policy to video_{label}.mp4 (needs an OpenGL backend:
     EGL by default, MUJOCO_GL=osmesa for OSMesa; and imageio-ffmpeg or ffmpeg)"""
     seed: int = 0
     """seed of the seeds: episode s uses fold_in(PRNGKey(seed), s)"""
+
+
+def default_labels(paths) -> list:
+    """Each policy's folder name for runs/NAME/policy.npz, else the file name without .npz;
+    numbered where they repeat."""
+    names = []
+    for path in paths:
+        stem = os.path.splitext(os.path.basename(path))[0]
+        names.append(os.path.basename(os.path.dirname(os.path.abspath(path)))
+                     if stem == "policy" else stem)
+    return [f"{n}-{i}" if names.count(n) > 1 else n for i, n in enumerate(names)]
+
+
+def default_out_dir(args: Args) -> str:
+    """runs/eval__{policies}__{protocol}__{terrain}: the policies' labels name the folder, so
+    that evaluating another policy does not overwrite this one's results."""
+    names = "+".join(file_label(label) for label in args.labels or default_labels(args.policy))
+    if len(names) > 120:  # a folder name is at most 255 bytes
+        names = names[:120] + f"+{len(args.policy)}"
+    return os.path.join("runs", f"eval__{names}__{args.protocol}__{args.terrain}")
+
+
+def file_label(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
 
 
 def validate(args: Args) -> Args:
@@ -122,7 +147,7 @@ def validate(args: Args) -> Args:
     if any(not label.strip() for label in args.labels):
         raise UserError("--labels: a label is empty")
     if args.out_dir is None:
-        args.out_dir = os.path.join("runs", f"eval__{args.protocol}__{args.terrain}")
+        args.out_dir = default_out_dir(args)
     problem = output_problem(args.out_dir, folder=True)
     if problem:
         raise UserError(f"--out-dir: {problem}")
@@ -136,9 +161,7 @@ def validate(args: Args) -> Args:
 
 def parse(argv: Optional[list[str]] = None) -> Args:
     """The flags in argv (default sys.argv[1:]); tyro exits with code 2 on one it cannot parse."""
-    import tyro
-
-    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    return run_utils.parse_flags(Args, argv, description=run_utils.description(__doc__))
 
 
 def refused(error: UserError) -> int:
@@ -590,10 +613,6 @@ def write_figures(result: dict, out_dir: str) -> list:
     return paths
 
 
-def file_label(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
-
-
 # ---------------------------------------------------------------------------------------------
 # Video
 # ---------------------------------------------------------------------------------------------
@@ -717,17 +736,6 @@ def load_inputs(args: Args):
     return robot, policies, attackers, labels
 
 
-def default_labels(paths) -> list:
-    """Each policy's folder name for runs/NAME/policy.npz, else the file name without .npz;
-    numbered where they repeat."""
-    names = []
-    for path in paths:
-        stem = os.path.splitext(os.path.basename(path))[0]
-        names.append(os.path.basename(os.path.dirname(os.path.abspath(path)))
-                     if stem == "policy" else stem)
-    return [f"{n}-{i}" if names.count(n) > 1 else n for i, n in enumerate(names)]
-
-
 def check_sizes(env, policies, attackers, args: Args):
     obs_size = env.observation_size["state"][0]
     privileged_size = env.observation_size["privileged_state"][0]
@@ -763,6 +771,7 @@ def main(args: Args) -> dict:
     """Evaluates; returns the result dict written to metrics.json (with the raw records of each
     run under "records", which the JSON leaves out). Raises UserError for bad input."""
     args = validate(args)
+    run_utils.use_compile_cache()
     robot, policies, attackers, labels = load_inputs(args)
     if args.command_vx is None:
         args.command_vx = 1.0 if robot == "aliengo" else 0.0

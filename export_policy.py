@@ -1,6 +1,7 @@
 """Export a trained policy for a robot's computer: plain arrays and a JSON manifest, no JAX.
 
     python export_policy.py runs/NAME/policy.npz                 # -> runs/NAME/export/
+    python export_policy.py docs/FOLDER/policy.npz               # -> runs/export__FOLDER/
     python export_policy.py runs/NAME/policy.npz --out-dir deploy_aliengo
 
 Writes `policy.npz` (layer_0_kernel, layer_0_bias, ..., obs_mean, obs_var: float32 arrays; with
@@ -27,6 +28,7 @@ import tyro
 
 from envs import legged
 from envs.policy import PolicyFileError, load_policy
+import run_utils
 from run_utils import output_problem
 
 
@@ -147,17 +149,28 @@ class Args:
     policy: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="POLICY")]
     """a policy.npz written by a training script"""
     out_dir: Optional[str] = None
-    """output folder (created with its parents); default: export/ beside the policy"""
+    """output folder (created with its parents); default export/ beside the policy, or
+    runs/export__{folder} for a policy under the repository's docs/"""
 
 
 class UserError(Exception):
     """A bad flag or file: reported as one line, exit code 2, no traceback."""
 
 
+DOCS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs")
+
+
+def default_out_dir(policy: str) -> str:
+    """export/ beside the policy; for a policy committed under the repository's docs/,
+    runs/export__{its folder} instead, so that an export leaves the working tree clean."""
+    folder = os.path.dirname(os.path.abspath(policy))
+    if os.path.commonpath([folder, DOCS]) == DOCS:
+        return os.path.join("runs", f"export__{os.path.basename(folder)}")
+    return os.path.join(folder, "export")
+
+
 def main(args: Args) -> None:
-    out_dir = args.out_dir
-    if out_dir is None:
-        out_dir = os.path.join(os.path.dirname(os.path.abspath(args.policy)), "export")
+    out_dir = default_out_dir(args.policy) if args.out_dir is None else args.out_dir
     problem = output_problem(out_dir, folder=True)
     if problem:
         raise UserError(f"--out-dir: {problem}")
@@ -174,7 +187,7 @@ def main(args: Args) -> None:
 def cli(argv: Optional[list[str]] = None) -> int:
     """The command line: the flags in argv (default sys.argv[1:]) -> exit code, 0, or 2 after
     one stderr line `error: ...` (tyro exits 2 itself on a flag it cannot parse)."""
-    args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    args = run_utils.parse_flags(Args, argv, description=run_utils.description(__doc__))
     try:
         main(args)
     except UserError as error:

@@ -1018,6 +1018,7 @@ class Logger:
 
     def __init__(self, args: Args, run_dir: str, write: bool = True, start_iteration: int = 0):
         self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.compiled = start_iteration + 1  # its time is mostly the compile's: no throughput
         self.file = run_utils.open_log(run_dir, start_iteration) if write else open(os.devnull,
                                                                                     "a")
         self.write = write
@@ -1040,8 +1041,9 @@ class Logger:
             def v(key, spec):
                 return show(metrics.get(key), spec)
 
-            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{v('charts/steps_per_s', '7,.0f')} sps | return "
+            sps = show(None if iteration == self.compiled else metrics['charts/steps_per_s'],
+                       '7,.0f')
+            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | {sps} sps | return "
                   f"{v('charts/episode_return', '6.2f')} | len "
                   f"{v('charts/episode_length_s', '5.1f')} s | up {v('charts/stood_up', '.2f')} | "
                   f"r_ori {v('charts/r_ori', '.3f')} | task {v('charts/task_reward', '.3f')} | "
@@ -1137,8 +1139,14 @@ RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_pr
                      "process_id", "log_every", "save_every", "track")
 
 
+# the CPU recipe (README.md), which a run on a machine without a GPU is pointed to
+CPU_COMMAND = ("python hinf_ppo_a1_biped.py --variant ours --num-envs 512 --rollout-length 24 "
+               "--iterations 500")
+
+
 def main(args: Args) -> dict:
     """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
+    run_utils.use_compile_cache()
     if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
         args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
     args = validate(args)
@@ -1168,18 +1176,20 @@ def main(args: Args) -> dict:
                f"processes={jax.process_count()} -> {run_dir}", flush=True)
         report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}"
                ": on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C "
-               "stops at once until it is done", flush=True)
+               "or SIGTERM stops at once until it is done", flush=True)
         logger = Logger(args, run_dir, run_utils.is_main_process(), int(train_state.iteration))
         try:
             train_state, metrics, stopped = run_utils.train_loop(
                 step, train_state, iterations=args.iterations,
                 steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
-                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report)
+                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report,
+                cpu_command=CPU_COMMAND)
         finally:
             logger.close()
         if not stopped:
             report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-                   f"policy {policy_path}", flush=True)
+                   f"policy {policy_path}; " + run_utils.next_steps(
+                       checkpoint_path, args.iterations, "--policy", policy_path), flush=True)
     if metrics:
         report(f"last iteration: stood up {show(metrics['charts/stood_up'], '.2f')}, r_ori "
                f"{show(metrics['charts/r_ori'], '.3f')}, task reward "

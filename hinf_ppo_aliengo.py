@@ -8,7 +8,8 @@ L_Hinf = E[eta ||d|| - C + V_cost(s) - V_cost(s')], and lambda follows dual grad
 
     python hinf_ppo_aliengo.py --eta 1.0                       # the paper's method ("ours")
     python hinf_ppo_aliengo.py --variant baseline              # curriculum forces, no H-inf
-    python hinf_ppo_aliengo.py --num-envs 64 --iterations 50   # a CPU-sized run
+    python hinf_ppo_aliengo.py --terrain flat --num-envs 512 --rollout-length 24 \
+        --iterations 500 --final-action-std 0.2                # the CPU recipe (README.md)
 
 Reading order: Args; the env wrapper; the networks; the rollout; advantages; losses; the PPO
 update; `train_step`, which is Algorithm 1 line by line; then setup, logging and `main`. The
@@ -134,16 +135,12 @@ class Args:
     max_grad_norm: float = 1.0
     """gradient-norm clip, applied to each network on its own (actor, V, V_cost, disturber)"""
     init_action_std: float = 0.5
-    """initial standard deviation of the actor's Gaussian. Not rsl_rl's 1.0: with the Aliengo's
-    action scale 0.5 and Kp 40 that saturates a motor nearly every step, Table 2's torque-limit
-    term then zeroes every clipped reward, and nothing is learned (measured: reward 0.0 for
-    60 iterations at 64 envs)"""
+    """initial std of the actor's Gaussian; below rsl_rl's 1.0, which saturates the motors so
+    that the torque-limit term zeroes every reward"""
     final_action_std: Optional[float] = None
-    """bound the actor's std falls to: the std stays learned but is capped by a bound that falls
-    log-linearly from --init-action-std to this over --action-std-schedule. None: no bound.
-    On the CPU recipe the learned std only fell 0.5 -> 0.41 in 500 iterations and the policy's
-    mean action overshot its command (1.50 m/s at 1.0); bounded to 0.2 from iteration 350 on,
-    1.13-1.20 at iterations 450-500 (docs/walking_cpu/noise_schedule/)"""
+    """cap on the learned std, falling log-linearly from --init-action-std to this over
+    --action-std-schedule, so that a short run's policy stops overshooting its command
+    (docs/design.md, "Action noise schedule"); None: no cap"""
     action_std_schedule: Optional[tuple[int, int]] = None
     """(first, last) iteration of the bound's fall; no bound before first, --final-action-std
     from last on. Default (50%, 70%) of --iterations at the run's start (kept on --resume)"""
@@ -152,21 +149,19 @@ class Args:
     critic_hidden: tuple[int, ...] = (512, 256, 128)
     """hidden layers of V, V_cost and the disturber (ELU)"""
     velocity_estimator: bool = True
-    """give the actor an estimate of its base linear velocity, from a network that regresses
-    the true velocity on the actor's observation history (HIMLoco's estimator, the paper's
-    baseline). Without it the actor cannot tell its speed: it ran 1.65 m/s at a 1.0 command"""
+    """give the actor an estimate of its base velocity, regressed on its observation history
+    (HIMLoco's estimator), so that it can tell its speed (docs/design.md, "Velocity
+    estimator")"""
     estimator_hidden: tuple[int, ...] = (256, 128)
     """hidden layers of the velocity estimator (ELU)"""
     estimator_coef: float = 1.0
     """weight of the estimator's mean squared error in the loss"""
     estimator_learning_rate: float = 1e-3
-    """the estimator's Adam step size, fixed: the KL schedule, which sets the actor's and the
-    critics', held them at 1e-5 to 5e-5 in the CPU recipe, and an estimator trained at that
-    rate read 0.98 m/s when the robot ran 1.35 (HIMLoco gives its estimator its own 1e-3)"""
+    """the estimator's own fixed Adam step size, as HIMLoco's: the KL-adapted rate of the actor
+    is too small for it to keep up (docs/design.md, "Velocity estimator")"""
     estimator_sees_command: bool = True
-    """the estimator reads the whole observation, commands included; --no-estimator-sees-command
-    zeroes each frame's command entries in its input (with the command, its estimate stays near
-    the command at 1.0 m/s; offline, without it, no better: docs/walking_cpu/)"""
+    """the estimator reads the commands too; --no-estimator-sees-command zeroes them in its
+    input, so that its estimate cannot lean on the command (docs/design.md)"""
 
     # --- disturber and H-infinity
     variant: Optional[str] = None
@@ -212,9 +207,8 @@ class Args:
     disturber_ent_coef: float = 0.0
     """entropy bonus of the disturber"""
     eta_min_force_norm: float = 0.05
-    """skip the eta update when the mean ||d|| of a rollout is below this (5 N of 100 N): with
-    almost no force, sum C / sum ||d|| measures the cost the pushes do not cause (the curriculum's
-    first non-skipped update at ||d|| ~ 1e-3 sent eta to ~110)"""
+    """skip the eta update when a rollout's mean ||d|| is below this: with almost no force,
+    sum C / sum ||d|| measures cost the pushes did not cause (docs/paper-readings.md)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1100,6 +1094,7 @@ class Logger:
 
     def __init__(self, args: Args, run_dir: str, write: bool = True, start_iteration: int = 0):
         self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.compiled = start_iteration + 1  # its time is mostly the compile's: no throughput
         self.file = run_utils.open_log(run_dir, start_iteration) if write else open(os.devnull,
                                                                                     "a")
         self.write = write
@@ -1122,13 +1117,15 @@ class Logger:
             def v(key, spec):
                 return show(metrics.get(key), spec)
 
-            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | "
-                  f"{v('charts/steps_per_s', '7,.0f')} sps | return "
+            sps = show(None if iteration == self.compiled else metrics['charts/steps_per_s'],
+                       '7,.0f')
+            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | {sps} sps | return "
                   f"{v('charts/episode_return', '6.2f')} | task {v('charts/task_reward', '.3f')}"
                   f" | cost {v('charts/cost', '.3f')} | |d| {v('hinf/force_N', '5.1f')} N (push "
                   f"{v('hinf/push_N', '4.1f')}) | eta {v('hinf/eta', '.3f')} | lambda "
                   f"{v('hinf/lambda', '.3f')} | L_Hinf {v('hinf/l_hinf', '+.3f')} | kl "
-                  f"{v('losses/kl', '.4f')} | level {v('charts/terrain_level', '.2f')}",
+                  f"{v('losses/kl', '.4f')}" + (f" | level {v('charts/terrain_level', '.2f')}"
+                                                if self.args.terrain == "curriculum" else ""),
                   flush=True)
 
     def close(self):
@@ -1242,8 +1239,14 @@ RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_pr
                      "process_id", "log_every", "save_every", "track")
 
 
+# the CPU recipe (README.md), which a run on a machine without a GPU is pointed to
+CPU_COMMAND = ("python hinf_ppo_aliengo.py --terrain flat --num-envs 512 --rollout-length 24 "
+               "--iterations 500 --final-action-std 0.2")
+
+
 def main(args: Args) -> dict:
     """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
+    run_utils.use_compile_cache()
     if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
         args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
     args = validate(args)
@@ -1273,18 +1276,20 @@ def main(args: Args) -> dict:
                f"processes={jax.process_count()} -> {run_dir}", flush=True)
         report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}"
                ": on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C "
-               "stops at once until it is done", flush=True)
+               "or SIGTERM stops at once until it is done", flush=True)
         logger = Logger(args, run_dir, run_utils.is_main_process(), int(train_state.iteration))
         try:
             train_state, metrics, stopped = run_utils.train_loop(
                 step, train_state, iterations=args.iterations,
                 steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
-                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report)
+                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report,
+                cpu_command=CPU_COMMAND)
         finally:
             logger.close()
         if not stopped:
             report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-                   f"policy {policy_path}", flush=True)
+                   f"policy {policy_path}; " + run_utils.next_steps(
+                       checkpoint_path, args.iterations, "--policy", policy_path), flush=True)
     if metrics:
         report(f"last iteration: task reward {show(metrics['charts/task_reward'], '.3f')}, cost "
                f"{show(metrics['charts/cost'], '.3f')}, mean force "

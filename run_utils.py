@@ -24,8 +24,10 @@ import fcntl
 import json
 import math
 import os
+import shlex
 import signal
 import sys
+import threading
 import time
 import zipfile
 from typing import Callable, Iterable, Optional
@@ -226,6 +228,28 @@ def fields_given(args_type, argv: Optional[list[str]], parsed, names: Iterable[s
     return {name for name in names if getattr(parsed, name) == getattr(moved, name)}
 
 
+def description(doc: str) -> str:
+    """A module docstring's first paragraph, whole, as one line: the --help description."""
+    return " ".join(doc.strip().split("\n\n")[0].split())
+
+
+def join_help_lines(text: str) -> str:
+    """A field docstring's lines joined into paragraphs (blank lines kept). tyro 1.0 removes
+    single line breaks before it dedents, so an indented continuation line kept its break and
+    --help wrapped raggedly at the source's line ends."""
+    paragraphs = text.split("\n\n")
+    return "\n\n".join(" ".join(paragraph.split()) for paragraph in paragraphs).strip()
+
+
+def parse_flags(args_type, argv: Optional[list[str]] = None, **kwargs):
+    """tyro.cli(args_type, args=argv, **kwargs), its help text with whole lines."""
+    import tyro
+    from tyro import _strings
+
+    _strings.remove_single_line_breaks = join_help_lines  # read by tyro's docstring parser
+    return tyro.cli(args_type, args=argv, **kwargs)
+
+
 def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None,
             variants: Optional[tuple[dict, tuple]] = None) -> int:
     """Parses argv (default sys.argv[1:]) into args_type with tyro and runs main(args). A
@@ -239,7 +263,7 @@ def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None,
     to its own --iterations (parsed against the script's defaults, it went on to 5000)."""
     import tyro
 
-    args = tyro.cli(args_type, args=argv)
+    args = parse_flags(args_type, argv)
     try:
         if variants is not None and args.variant is not None:
             check_variant(dataclasses.replace(args), *variants,
@@ -267,6 +291,29 @@ def run_cli(main: Callable, args_type, argv: Optional[list[str]] = None,
 # becomes an all-reduce). Parameters are replicated, so every device holds the same values after
 # every update.
 # ---------------------------------------------------------------------------------------------
+
+
+COMPILE_CACHE_SWITCH = "HINF_LOCO_COMPILE_CACHE"  # 0: no persistent compilation cache
+
+
+def compile_cache_folder() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "hinf-loco", "jax")
+
+
+def use_compile_cache() -> Optional[str]:
+    """JAX's persistent compilation cache for every program, in compile_cache_folder(): a
+    second start of the same size loads its compiles instead of recompiling them (measured in
+    docs/reference.md). $HINF_LOCO_COMPILE_CACHE=0 turns it off; a folder already chosen
+    ($JAX_COMPILATION_CACHE_DIR, the tests' .jax_cache/) is kept. Returns the folder in use."""
+    import jax
+
+    folder = jax.config.jax_compilation_cache_dir
+    if folder or os.environ.get(COMPILE_CACHE_SWITCH, "1") == "0":
+        return folder or None
+    folder = compile_cache_folder()
+    jax.config.update("jax_compilation_cache_dir", folder)
+    return folder
 
 
 def connect_processes(coordinator_address: Optional[str], num_processes: Optional[int],
@@ -659,10 +706,34 @@ def run_folder(args, resume: Optional[str] = None, start_over: bool = False,
         except OSError as error:  # what the check cannot see (a full disk, a race)
             raise UserError(f"{option}: cannot write to {run_dir}: "
                             f"{error.strerror or error}") from None
-        yield run_dir
+        with SignalStop(report, lambda signum: stopped_early(signum, run_dir, resume)) as stop:
+            ACTIVE_STOPS.append(stop)
+            try:
+                yield run_dir
+            finally:
+                ACTIVE_STOPS.remove(stop)
     finally:
         if lock is not None:
             release_lock(lock)
+
+
+NOT_A_RUN = ("args.json", LOCK_NAME, "metrics.jsonl")  # what a run that trained nothing leaves
+
+
+def stopped_early(signum: int, run_dir: str, resume: Optional[str]) -> str:
+    """A signal before the first iteration finished: a new run's folder, which holds nothing
+    trained, is removed; a resumed run's checkpoint is as it was. Returns the line to print."""
+    stopped = f"stopped by {signal_name(signum)} before the first iteration finished"
+    if resume:
+        return f"{stopped}; {resume} is unchanged; continue with: {resume_command(resume)}"
+    with contextlib.suppress(OSError):
+        if held_run(run_dir) is None and set(os.listdir(run_dir)) <= set(NOT_A_RUN):
+            for name in os.listdir(run_dir):
+                os.remove(os.path.join(run_dir, name))
+            os.rmdir(run_dir)
+    if os.path.exists(run_dir):
+        return f"{stopped}; nothing was trained ({run_dir} is kept: it holds other files)"
+    return f"{stopped}; nothing was trained, and {run_dir} is removed"
 
 
 def open_log(run_dir: str, iteration: int):
@@ -734,36 +805,97 @@ def flatten_groups(groups: dict) -> dict:
 # ---------------------------------------------------------------------------------------------
 
 
-class SignalStop:
-    """Ctrl-C and SIGTERM in a training loop, as a context manager.
+SIGNAL_NAMES = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
 
-    Until arm() (the loop calls it when the first iteration has finished) a signal ends the
-    process at once, by the signal's default action: nothing is trained yet, and a Python
-    handler would run only when XLA's compile of the first iteration returns, minutes later at
-    the paper's size. After arm(), the first signal asks the loop to stop after the running
+
+def signal_name(signum: int) -> str:
+    return SIGNAL_NAMES.get(signum, f"signal {signum}")
+
+
+def program_command(*flags: str) -> str:
+    """The command that runs this program again with flags, as the user started it."""
+    return shlex.join(["python", sys.argv[0] or "SCRIPT", *flags])
+
+
+def resume_command(checkpoint_path: str) -> str:
+    return program_command("--resume", checkpoint_path)
+
+
+def next_steps(checkpoint_path: str, iterations: int, *evaluate_flags: str) -> str:
+    """A finished run's next commands: evaluate its output, or train on for as long again."""
+    return (f"evaluate with: {shlex.join(['python', 'evaluate.py', *evaluate_flags])}; train on "
+            f"with: {resume_command(checkpoint_path)} --iterations {2 * iterations}")
+
+
+ACTIVE_STOPS: list = []  # the SignalStop of the run folder being worked in (run_folder's)
+
+
+class SignalStop:
+    """Ctrl-C and SIGTERM in a run, as a context manager.
+
+    Until arm() (the loop calls it when the first iteration has finished) nothing is trained,
+    and a Python handler would run only when XLA's compile returns, minutes later at the
+    paper's size: a watcher thread, woken through signal.set_wakeup_fd (XLA's compile releases
+    the GIL), prints early_stop(signum)'s one line at once and ends the process with exit code
+    128 + signum. After arm(), the first signal asks the loop to stop after the running
     iteration and save; a second Ctrl-C aborts at once. The previous handlers are restored on
-    exit.
+    exit. early_stop: the line to print (it may clean up); None ends the process silently.
     """
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
-    def __init__(self, report: Callable = print):
+    def __init__(self, report: Callable = print, early_stop: Optional[Callable] = None):
         self.report = report
+        self.early_stop = early_stop
         self.signal = None
         self.previous = {}
+        self.armed = False
+        self.wakeup = None  # (the previous wakeup fd, the pipe's write end)
+        self.stopping = threading.Lock()
 
     def __enter__(self):
-        self.previous = {sig: signal.signal(sig, signal.SIG_DFL) for sig in self.SIGNALS}
+        if threading.current_thread() is not threading.main_thread():
+            return self  # signals reach the main thread's handlers only
+        self.previous = {sig: signal.signal(sig, self._stop_at_once) for sig in self.SIGNALS}
+        read, write = os.pipe()
+        os.set_blocking(write, False)
+        self.wakeup = (signal.set_wakeup_fd(write, warn_on_full_buffer=False), write)
+        threading.Thread(target=self._watch, args=(read,), daemon=True).start()
         return self
 
+    def _watch(self, read: int):
+        with os.fdopen(read, "rb", buffering=0) as pipe:
+            while (byte := pipe.read(1)) and not self.armed:
+                if byte[0] in self.SIGNALS:
+                    self._stop_at_once(byte[0], None)
+
+    def _stop_at_once(self, signum, _frame):
+        if self.armed or not self.stopping.acquire(blocking=False):
+            return
+        try:
+            line = self.early_stop(signum) if self.early_stop else None
+            if line:
+                self.report(line, flush=True)
+        finally:
+            os._exit(128 + signum)
+
+    def _disarm_watch(self):
+        if self.wakeup is not None:
+            previous, write = self.wakeup
+            signal.set_wakeup_fd(previous)
+            os.close(write)  # the watcher reads the end of the pipe and returns
+            self.wakeup = None
+
     def arm(self):
+        self.armed = True
+        self._disarm_watch()
         for sig in self.SIGNALS:
             signal.signal(sig, self._request)
 
     def _request(self, signum, _frame):
         self.signal = signum
         signal.signal(signal.SIGINT, signal.default_int_handler)
-        self.report(f"signal {signum}: saving after this iteration", flush=True)
+        self.report(f"{signal_name(signum)}: saving after this iteration", flush=True)
 
     def requested(self) -> bool:
         """A signal to any process stops all of them after the same iteration."""
@@ -776,6 +908,8 @@ class SignalStop:
         return requested
 
     def __exit__(self, *exc):
+        self.armed = True
+        self._disarm_watch()
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
         return False
@@ -786,16 +920,32 @@ class SignalStop:
 # ---------------------------------------------------------------------------------------------
 
 
+CPU_NOTE_S = 2 * 3600  # a CPU run projected longer than this is told of the CPU-sized run
+
+
+def cpu_note(seconds_per_iteration: float, iterations_left: int, cpu_command: Optional[str],
+             backend: str) -> Optional[str]:
+    """The line for a run on a machine without a GPU that would take hours, or None."""
+    projected = seconds_per_iteration * iterations_left
+    if backend != "cpu" or cpu_command is None or projected <= CPU_NOTE_S:
+        return None
+    return (f"note: no GPU here; at {seconds_per_iteration:.1f} s per iteration the "
+            f"{iterations_left} iterations left take about {projected / 3600:.1f} h on this "
+            f"machine; a CPU-sized run: {cpu_command}")
+
+
 def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: int,
                save: Callable, log: Callable, save_every: int, checkpoint_path: str,
-               report: Callable = print):
+               report: Callable = print, cpu_command: Optional[str] = None):
     """Calls state, metrics = step(state) until state.iteration reaches iterations; logs every
     iteration with its env steps and timings, saves every save_every iterations and at the end,
     and stops on a NaN (FloatingPointError, the last good checkpoint kept), on an output that
     cannot be written (SaveError naming the file and the last good checkpoint) or on a signal
     (SignalStop: at once while the first iteration compiles, after the running one and saved
-    later). A resumed run saves first, so that its folder's policy (or attacker) file is the
-    checkpoint's again before anything else happens. Returns (state, the last iteration's
+    later; every stop names the --resume command). A resumed run saves first, so that its
+    folder's policy (or attacker) file is the checkpoint's again before anything else happens.
+    After the first timed iteration, a CPU run that would take hours prints cpu_note's line.
+    Returns (state, the last iteration's
     metrics, whether a signal stopped it)."""
     import jax
 
@@ -806,7 +956,8 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
     def last_good() -> str:
         if not saved:
             return "no checkpoint was written yet"
-        return f"the last good checkpoint is {checkpoint_path}, iteration {saved[-1]}"
+        return (f"the last good checkpoint is {checkpoint_path}, iteration {saved[-1]}; "
+                f"continue with: {resume_command(checkpoint_path)}")
 
     def writing(write: Callable, *arguments):
         try:
@@ -818,7 +969,8 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
 
     if start_iteration:  # a kill between a save's two files left the second one behind
         writing(save, state)
-    with SignalStop(report) as stop:
+    own = contextlib.nullcontext(ACTIVE_STOPS[-1]) if ACTIVE_STOPS else SignalStop(report)
+    with own as stop:
         while int(state.iteration) < iterations and not (stopped := stop.requested()):
             started = time.time()
             state, device_metrics = step(state)
@@ -826,8 +978,8 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
             iteration = int(state.iteration)
             if not metrics.pop("finite"):
                 raise FloatingPointError(
-                    f"NaN or inf in losses or parameters at iteration {iteration}; stopping. "
-                    f"The last good checkpoint is {checkpoint_path} (if one was written).")
+                    f"NaN or inf in losses or parameters at iteration {iteration}; stopping; "
+                    f"{last_good()}")
             elapsed = time.time() - started
             metrics = {"env_steps": iteration * steps_per_iteration,
                        "charts/steps_per_s": steps_per_iteration / elapsed,
@@ -835,12 +987,18 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
             if iteration == start_iteration + 1:
                 report(f"first iteration (compile + run) took {elapsed:.1f} s", flush=True)
                 stop.arm()  # from now on a signal saves and stops after the running iteration
+            elif iteration == start_iteration + 2:
+                note = cpu_note(elapsed, iterations - iteration, cpu_command,
+                                jax.default_backend())
+                if note:
+                    report(note, flush=True)
             writing(log, iteration, metrics)
             if iteration % save_every == 0 or iteration == iterations:
                 writing(save, state)
                 saved.append(iteration)
     if stopped:
         writing(save, state)
-        report(f"stopped by signal {stop.signal} at iteration {int(state.iteration)}; "
-               f"checkpoint saved to {checkpoint_path}", flush=True)
+        report(f"stopped by {signal_name(stop.signal)} at iteration {int(state.iteration)}; "
+               f"checkpoint saved to {checkpoint_path}; continue with: "
+               f"{resume_command(checkpoint_path)}", flush=True)
     return state, metrics, stopped

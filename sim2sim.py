@@ -32,11 +32,13 @@ import json
 import math
 import os
 import sys
+import time
 import types
 from typing import Annotated, Optional
 
 import tyro
 
+import run_utils
 from deploy.numpy_policy import NumpyPolicy  # NumPy only
 
 # evaluate.py's protocols for each robot (less the attack, which needs a trained attacker and
@@ -68,7 +70,8 @@ class Args:
     seed: int = 0
     """seed of the force schedule"""
     out: Optional[str] = None
-    """metrics JSON (default: export_dir/sim2sim.json); missing folders are created"""
+    """metrics JSON, missing folders created; default one file per run in EXPORT_DIR,
+    sim2sim__{protocol}__{terrain}__seed{seed}__{time}.json"""
     video: Optional[str] = None
     """MP4 path, where OpenGL rendering works"""
     viewer: bool = False
@@ -92,7 +95,12 @@ def check_robot(manifest: dict, protocol: str, terrain_name: str) -> None:
 
 
 def out_path(args: Args) -> str:
-    return os.path.join(args.export_dir, "sim2sim.json") if args.out is None else args.out
+    """--out, by default one file per run in the export folder (a second run keeps the first's):
+    sim2sim__{protocol}__{terrain}__seed{seed}__{time}.json, the time fixed at the first call."""
+    if args.out is None:
+        args.out = os.path.join(args.export_dir, f"sim2sim__{args.protocol}__{args.terrain}__"
+                                f"seed{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}.json")
+    return args.out
 
 
 def validate(args: Args) -> NumpyPolicy:
@@ -144,7 +152,7 @@ def validate(args: Args) -> NumpyPolicy:
 
 
 def parse(argv=None) -> Args:
-    return tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
+    return run_utils.parse_flags(Args, argv, description=run_utils.description(__doc__))
 
 
 if __name__ == "__main__":  # a mistake is refused before the heavy imports below (seconds)
@@ -441,6 +449,7 @@ def main(argv=None, args: Optional[Args] = None) -> int:
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    run_utils.use_compile_cache()
     open_viewer = None
     if args.viewer:
         import mujoco.viewer

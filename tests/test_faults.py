@@ -274,7 +274,8 @@ def test_a_full_disk_while_saving_is_one_line_and_keeps_the_last_checkpoint(
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: cannot write runs/disk/checkpoint.npz: No space left on device "
                    "(errno 28); stopped, the last good checkpoint is runs/disk/checkpoint.npz, "
-                   "iteration 1"], err
+                   "iteration 1; continue with: "
+                   + run_utils.resume_command("runs/disk/checkpoint.npz")], err
     folder = tmp_path / "runs" / "disk"
     assert sorted(os.listdir(folder)) == [".lock", "args.json", "checkpoint.npz",
                                           "metrics.jsonl"]  # the partial file deleted

@@ -456,14 +456,15 @@ def test_bad_input_is_one_clear_line(workdir):
 def test_a_signal_during_the_compile_ends_the_run_at_once(workdir):
     """Before the first iteration has finished nothing is trained, and a Python handler would
     run only when XLA's compile returns (minutes at the paper's size): SIGTERM ends the process
-    within seconds, by the signal's default action, leaving no checkpoint."""
+    within seconds (a watcher thread), with one line, exit code 128 + 15, and no run folder."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
     flags = ["--num-envs", "6", "--rollout-length", "4", "--num-minibatches", "2",
              "--actor-hidden", "16", "--critic-hidden", "16", "--terrain", "flat",
              "--run-name", "compile_stop"]
     process = subprocess.Popen([sys.executable, os.path.join(REPO, "hinf_ppo_aliengo.py"), *flags],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               env={**env, "TF_CPP_MIN_LOG_LEVEL": "3"})
+                               env={**env, "TF_CPP_MIN_LOG_LEVEL": "3",
+                                    "HINF_LOCO_COMPILE_CACHE": "0"})
     try:
         for line in process.stdout:
             if line.startswith("compiling"):
@@ -471,13 +472,16 @@ def test_a_signal_during_the_compile_ends_the_run_at_once(workdir):
         time.sleep(1.0)  # well inside the compile (about a minute)
         sent = time.time()
         process.send_signal(signal.SIGTERM)
-        process.wait(timeout=60)
+        rest = process.communicate(timeout=60)[0]
         ended_after = time.time() - sent
     finally:
         process.kill()
-    assert process.returncode == -signal.SIGTERM
+    assert process.returncode == 128 + signal.SIGTERM
     assert ended_after < 5.0, ended_after
-    assert not os.path.exists(os.path.join("runs", "compile_stop", "checkpoint.npz"))
+    assert rest.strip().splitlines() == [
+        "stopped by SIGTERM before the first iteration finished; nothing was trained, and "
+        "runs/compile_stop is removed"], rest
+    assert not os.path.exists(os.path.join("runs", "compile_stop"))
 
 
 def test_sigterm_saves_a_checkpoint_before_exit(workdir):
