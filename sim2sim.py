@@ -148,6 +148,13 @@ def validate(args: Args) -> NumpyPolicy:
         check_robot(policy.manifest, args.protocol, args.terrain)
     except ValueError as error:  # ExportFileError included
         raise UserError(str(error)) from None
+    if args.command is not None:  # the ranges the policy was trained on, as evaluate.py checks
+        from envs import A1BipedConfig, AliengoConfig
+        config = AliengoConfig() if policy.manifest["robot"] == "aliengo" else A1BipedConfig()
+        try:
+            run_utils.check_command(args.command, config, "--command")
+        except run_utils.UserError as error:
+            raise UserError(str(error)) from None
     return policy
 
 

@@ -332,6 +332,8 @@ def sim2sim_cases() -> dict:
                  ("difficulty", ["2"], "--difficulty: must be in [0, 1]"),
                  ("command", ["1", "nan", "0"], "--command: VX VY YAW_RATE must be finite"),
                  ("command", ["inf", "0", "0"], "--command: VX VY YAW_RATE must be finite"),
+                 ("command", ["100", "0", "0"], "--command: vx 100 m/s is outside the env's "
+                  "command range"),
                  ("seed", ["-5"], "--seed: must be in [0, 2^32)"),
                  ("protocol", ["gentle"], "--protocol: unknown protocol"),
                  ("protocol", ["biped-impulse"], "does not apply to the aliengo policy"),
