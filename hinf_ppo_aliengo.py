@@ -5,6 +5,8 @@ as in *Learning H-Infinity Locomotion Control* (Long et al., CoRL 2024), Section
 Algorithm 1. The disturber maximises the cost it causes minus eta times its force; the actor
 maximises the PPO objective plus lambda times the H-infinity constraint term
 L_Hinf = E[eta ||d|| - C + V_cost(s) - V_cost(s')], and lambda follows dual gradient descent.
+The actor's estimate of that term uses the cost's GAE in place of its one-step difference
+(--hinf-gae-lambda; 0 is the paper's literal term): docs/paper-readings.md, item 6.
 
     python hinf_ppo_aliengo.py --eta 1.0                       # the paper's method ("ours")
     python hinf_ppo_aliengo.py --variant baseline              # curriculum forces, no H-inf
@@ -15,8 +17,8 @@ Reading order: Args; the env wrapper; the networks; the rollout; advantages; los
 update; `train_step`, which is Algorithm 1 line by line; then setup, logging and `main`. The
 whole iteration is one jitted function; the Python loop only logs and checkpoints. Devices,
 checkpoint files, signals and the CLI's error convention are plumbing, in run_utils.py.
-README.md ("Training") describes the outputs, the metric names, the units of C and ||d||, and how
-this file maps to the paper's equations.
+docs/reference.md describes the outputs and the metric names; docs/design.md the units of C
+and ||d||, and how this file maps to the paper's equations.
 """
 
 from __future__ import annotations
