@@ -78,8 +78,7 @@ class Args:
     """live mujoco.viewer (needs a display)"""
 
 
-class UserError(Exception):
-    """A bad flag or file: reported as one line, exit code 2, no traceback."""
+UserError = run_utils.UserError  # a bad flag or file: one line, exit code 2, no traceback
 
 
 def check_robot(manifest: dict, protocol: str, terrain_name: str) -> None:
@@ -124,8 +123,7 @@ def validate(args: Args) -> NumpyPolicy:
             and abs(0.02 / args.physics_dt - round(0.02 / args.physics_dt)) < 1e-6):
         raise UserError(f"--physics-dt: must divide the 0.02 s control period, got "
                         f"{args.physics_dt}")
-    if not 0 <= args.seed < 2**32:
-        raise UserError(f"--seed: must be in [0, 2^32), got {args.seed}")
+    run_utils.check_seed(args.seed)
     if not os.path.isdir(args.export_dir):
         raise UserError(f"{args.export_dir} is not a folder (run export_policy.py first)")
     for name in ("policy.npz", "policy.json"):
@@ -151,10 +149,7 @@ def validate(args: Args) -> NumpyPolicy:
     if args.command is not None:  # the ranges the policy was trained on, as evaluate.py checks
         from envs import A1BipedConfig, AliengoConfig
         config = AliengoConfig() if policy.manifest["robot"] == "aliengo" else A1BipedConfig()
-        try:
-            run_utils.check_command(args.command, config, "--command")
-        except run_utils.UserError as error:
-            raise UserError(str(error)) from None
+        run_utils.check_command(args.command, config, "--command")
     return policy
 
 
