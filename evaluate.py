@@ -5,6 +5,8 @@ intervals over seeds.
     python evaluate.py --policy a/policy.npz b/policy.npz --labels ours baseline \\
         --protocol continuous --terrain discrete --difficulty 0.5
     python evaluate.py --policy x/policy.npz --protocol attack --attacker x_attack/attacker.npz
+    python evaluate.py --policy a/policy.npz b/policy.npz --protocol sudden \\
+        --push-force 50 75 100 125 150                  # a sweep of push magnitudes, N
     python evaluate.py --policy biped/policy.npz --protocol biped-impulse --axis both
 
 Each seed is one episode of one environment (its own domain randomisation, spawn, observation
@@ -12,7 +14,9 @@ noise and force draws); all seeds of a policy run as one jitted `lax.scan` over 
 Every policy sees the same seeds, so the scheduled forces are identical across policies.
 Outputs in `--out-dir`: `metrics.json` (per-seed and aggregated metrics, the mean velocity
 curves), `tracking_{label}.png` per policy, `comparison.png` for several policies, and with
-`--video` `video_{label}.mp4`. README.md ("Evaluation") describes the protocols and metrics.
+`--video` `video_{label}.mp4`; a sweep of push magnitudes writes `sweep.png` (the metrics against
+the magnitude) and names each run's files `..._{magnitude}N`. README.md ("Evaluation")
+describes the protocols and metrics.
 """
 
 from __future__ import annotations
@@ -58,6 +62,10 @@ class Args:
     """none | continuous (0-100 N each step, Section 5.1) | sudden (150 N for 0.5 s every 4 s,
     Section 5.2) | attack (a trained attacker, Section 5.3) | biped-impulse (A1 biped: 100-150 N
     for 0.2 s every 5 s along x or y, Section 5.4)"""
+    push_force: tuple[float, ...] = (150.0,)
+    """--protocol sudden: the push magnitude, N (the paper's 150 N by default); several run a
+    sweep, every policy at every magnitude on the same seeds and push directions, with the
+    metrics per magnitude in metrics.json"""
     attacker: tuple[str, ...] = ()
     """--protocol attack: attacker files (attacker.npz from attack_disturber.py), one for all
     policies or one per policy, in the order of --policy"""
@@ -104,11 +112,17 @@ def default_out_dir(args: Args) -> str:
     names = "+".join(file_label(label) for label in args.labels or default_labels(args.policy))
     if len(names) > 120:  # a folder name is at most 255 bytes
         names = names[:120] + f"+{len(args.policy)}"
-    return os.path.join("runs", f"eval__{names}__{args.protocol}__{args.terrain}")
+    protocol = args.protocol
+    if protocol == "sudden" and tuple(args.push_force) != (DEFAULT_PUSH_FORCE,):
+        protocol += "_" + "-".join(f"{force:g}" for force in args.push_force) + "N"
+    return os.path.join("runs", f"eval__{names}__{protocol}__{args.terrain}")
 
 
 def file_label(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+
+
+DEFAULT_PUSH_FORCE = 150.0  # N, Section 5.2 (SUDDEN_FORCE below; Args' default)
 
 
 def validate(args: Args) -> Args:
@@ -129,6 +143,18 @@ def validate(args: Args) -> Args:
                             f"policy ({len(args.policy)}), got {len(args.attacker)}")
     elif args.attacker:
         raise UserError(f"--attacker: only used with --protocol attack, not {args.protocol}")
+    args.push_force = tuple(float(force) for force in args.push_force)
+    if not args.push_force:
+        raise UserError("--push-force: give at least one push magnitude (N)")
+    if args.protocol != "sudden" and args.push_force != (DEFAULT_PUSH_FORCE,):
+        raise UserError(f"--push-force: only used with --protocol sudden, not {args.protocol}")
+    for force in args.push_force:
+        if not (math.isfinite(force) and force > 0.0):
+            raise UserError(f"--push-force: must be positive, finite magnitudes (N), got "
+                            f"{force:g}")
+    if len(set(args.push_force)) != len(args.push_force):
+        raise UserError(f"--push-force: magnitudes must differ, got "
+                        f"{' '.join(f'{f:g}' for f in args.push_force)}")
     if args.terrain == "curriculum":
         raise UserError("--terrain: curriculum is the training map; evaluate on flat or one "
                         "tile type (rough_slope_up, stairs_up, discrete, ...)")
@@ -201,7 +227,7 @@ CONTINUOUS_MAX_FORCE = 100.0  # N
 # Section 5.2: "an intensity of 150N and a random direction sampled uniformly ... applied every
 # 4 seconds and last 0.5 seconds". The first push comes at 4 s (the robot has started walking),
 # then 8, 12, 16 s; each push keeps one direction, drawn per push and seed.
-SUDDEN_FORCE = 150.0  # N
+SUDDEN_FORCE = DEFAULT_PUSH_FORCE  # N; --push-force sets another (a runtime input)
 SUDDEN_PERIOD_S = 4.0
 SUDDEN_DURATION_S = 0.5
 # Section 5.4: "Every 5 seconds, the robot receives a large external force with an intensity of
@@ -215,9 +241,14 @@ BIPED_PERIOD_S = 5.0
 BIPED_DURATION_S = 0.2
 # The env clips forces at max_force: every scheduled protocol runs with the largest of them, so
 # that none/continuous/sudden on one terrain compile to one program (the schedule is a runtime
-# input); the attacker clips its own output at its meta["max_force"].
+# input); the attacker clips its own output at its meta["max_force"]. A --push-force above it
+# raises the clip to that push (another program).
 EVAL_MAX_FORCE = 150.0  # N
 SCHEDULE_IDS = {"none": 0, "continuous": 1, "sudden": 2, "biped-impulse": 3}
+# The sudden protocol at another magnitude than 150 N (--push-force): its own branch, so that
+# the paper's 150 N keeps its program's constant, and its results stay bit-identical (XLA
+# rounds a constant's product with the push direction differently from a runtime scalar's).
+SUDDEN_AT_MAGNITUDE_ID = 4
 AXIS_IDS = {"x": 0, "y": 1}
 
 
@@ -246,12 +277,13 @@ def continuous_force(step, rngs, dt=CONTROL_DT):
     return jax.vmap(lambda k: disturbance.uniform_force(k, CONTINUOUS_MAX_FORCE))(keys)
 
 
-def sudden_force(step, rngs, dt=CONTROL_DT):
-    """Section 5.2: 150 N for 0.5 s every 4 s (first at 4 s), one uniformly random direction
-    (on the sphere) per push."""
+def sudden_force(step, rngs, dt=CONTROL_DT, magnitude=SUDDEN_FORCE):
+    """Section 5.2: 150 N (or magnitude, N) for 0.5 s every 4 s (first at 4 s), one uniformly
+    random direction (on the sphere) per push. The directions do not depend on the magnitude,
+    so a sweep of magnitudes pushes each seed the same ways."""
     index, active = push_window(step, _steps(SUDDEN_PERIOD_S, dt), _steps(SUDDEN_DURATION_S, dt))
     directions = jax.vmap(disturbance.random_direction)(_fold(rngs, index))
-    return jnp.where(active, SUDDEN_FORCE, 0.0) * directions
+    return jnp.where(active, magnitude, 0.0) * directions
 
 
 def biped_impulse_force(step, rngs, heading, axis, dt=CONTROL_DT):
@@ -272,13 +304,16 @@ def biped_impulse_force(step, rngs, heading, axis, dt=CONTROL_DT):
     return jnp.where(active, forces, 0.0)
 
 
-def scheduled_force(schedule_id, step, rngs, heading, axis, dt=CONTROL_DT):
-    """The scheduled protocols behind one runtime switch (SCHEDULE_IDS)."""
+def scheduled_force(schedule_id, step, rngs, heading, axis, dt=CONTROL_DT,
+                    push_force=SUDDEN_FORCE):
+    """The scheduled protocols behind one runtime switch (SCHEDULE_IDS, and
+    SUDDEN_AT_MAGNITUDE_ID: the sudden protocol at push_force N, a runtime scalar)."""
     branches = [
         lambda s, r, h, a: no_force(s, r, dt),
         lambda s, r, h, a: continuous_force(s, r, dt),
         lambda s, r, h, a: sudden_force(s, r, dt),
         lambda s, r, h, a: biped_impulse_force(s, r, h, a, dt),
+        lambda s, r, h, a: sudden_force(s, r, dt, push_force),
     ]
     return jax.lax.switch(schedule_id, branches, step, rngs, heading, axis)
 
@@ -433,7 +468,8 @@ def tree_where(mask, on_true, on_false):
 
 def make_rollout(env, robot: str, num_steps: int):
     """A jitted rollout(policy_arrays, attacker_arrays or None, schedule_id, axis, reset_keys,
-    force_keys) -> records of (num_steps, seeds, ...) arrays.
+    force_keys, push_force) -> records of (num_steps, seeds, ...) arrays; push_force (N, a
+    runtime scalar: one program for every magnitude) is the sudden protocol's.
 
     Actions are the policy's mean. The Aliengo's episode ends at a fall: that robot's state is
     frozen from then on (its records are masked by episode_metrics). The biped runs on after a
@@ -459,7 +495,8 @@ def make_rollout(env, robot: str, num_steps: int):
         return a1_biped.heading_yaw(aliengo.quat_to_rot(qpos[3:7]))
 
     @jax.jit
-    def rollout(policy_arrays, attacker_arrays, schedule_id, axis, reset_keys, force_keys):
+    def rollout(policy_arrays, attacker_arrays, schedule_id, axis, reset_keys, force_keys,
+                push_force=jnp.float32(SUDDEN_FORCE)):
         policy = as_mlp(policy_arrays)
         state = jax.vmap(reset)(reset_keys)
         fallen = jnp.zeros(reset_keys.shape[0], bool)
@@ -470,7 +507,8 @@ def make_rollout(env, robot: str, num_steps: int):
                 force = attack_force(as_mlp(attacker_arrays), state.obs["privileged_state"])
             else:
                 yaw = jax.vmap(heading)(state.pipeline_state.qpos)
-                force = scheduled_force(schedule_id, t, force_keys, yaw, axis, env.dt)
+                force = scheduled_force(schedule_id, t, force_keys, yaw, axis, env.dt,
+                                        push_force)
             info = dict(state.info, disturbance=force)
             action = policy.mean(state.obs["state"])
             stepped = jax.vmap(env.step)(state.replace(info=info), action)
@@ -581,31 +619,84 @@ def save_figure(fig, path: str):
     _pyplot().close(fig)
 
 
+def swept_forces(result: dict) -> bool:
+    """A sudden run at magnitudes other than the paper's 150 N alone (--push-force)."""
+    return (result["protocol"] == "sudden"
+            and list(result.get("push_force_N", [DEFAULT_PUSH_FORCE])) != [DEFAULT_PUSH_FORCE])
+
+
+def run_suffix(result: dict, run: dict) -> str:
+    """The part of a run's file names after its label: _{axis} (biped), _{magnitude}N (a sudden
+    sweep), nothing for one run per policy."""
+    suffix = f"_{run['axis']}" if run["axis"] else ""
+    if swept_forces(result):
+        suffix += f"_{run['push_force_N']:g}N"
+    return suffix
+
+
+# the sweep figure's panels: (aggregate name, title, y label)
+SWEEP_PANELS = (("fell", "episodes with a fall", "fraction of episodes"),
+                ("time_to_first_fall_s", "time to first fall", "s (no fall: episode length)"),
+                ("tracking_error", "tracking error", "|vx - command| (m/s)"),
+                ("mean_cost", "cost", "mean cost C per step"))
+
+
+def draw_sweep(axes, result: dict):
+    """Each SWEEP_PANELS metric (mean, 95% CI over seeds) against the push magnitude, one line
+    per policy."""
+    labels = list(dict.fromkeys(run["label"] for run in result["runs"]))
+    for ax, (name, title, unit) in zip(axes, SWEEP_PANELS):
+        for i, label in enumerate(labels):
+            runs = sorted((r for r in result["runs"] if r["label"] == label),
+                          key=lambda r: r["push_force_N"])
+            ax.errorbar([r["push_force_N"] for r in runs],
+                        [r["aggregate"][name]["mean"] for r in runs],
+                        yerr=[r["aggregate"][name]["ci95"] or 0.0 for r in runs], capsize=3,
+                        marker="o", color=COLOURS[i % len(COLOURS)], label=label)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("push magnitude (N)")
+        ax.set_ylabel(unit, fontsize=8)
+        ax.grid(alpha=0.3)
+
+
 def write_figures(result: dict, out_dir: str) -> list:
-    """tracking_{label}[_{axis}].png per run and comparison.png for several policies."""
+    """tracking_{label}[_{axis}][_{magnitude}N].png per run, comparison.png for several
+    policies (one magnitude), sweep.png for a sudden run at several magnitudes."""
     plt = _pyplot()
     paths = []
     where = f"{result['terrain']}" + (f" d={result['difficulty']}" if result["terrain"] != "flat"
                                        else "")
+    swept = swept_forces(result)
     for run in result["runs"]:
         fig, ax = plt.subplots(figsize=(7, 3.5))
-        suffix = f"_{run['axis']}" if run["axis"] else ""
-        draw_tracking(ax, result, [run], f"{run['label']}: {result['protocol']}"
+        magnitude = f" {run['push_force_N']:g} N" if swept else ""
+        draw_tracking(ax, result, [run], f"{run['label']}: {result['protocol']}{magnitude}"
                       f"{' along ' + run['axis'] if run['axis'] else ''}, {where}, "
                       f"{result['seeds']} seeds")
         ax.legend(fontsize=8, loc="lower left")
-        path = os.path.join(out_dir, f"tracking_{file_label(run['label'])}{suffix}.png")
+        path = os.path.join(out_dir, f"tracking_{file_label(run['label'])}"
+                                     f"{run_suffix(result, run)}.png")
         save_figure(fig, path)
         paths.append(path)
-    if len(result["policies"]) > 1:
+    if swept and len(result["push_force_N"]) > 1:
+        fig, axes = plt.subplots(1, len(SWEEP_PANELS), figsize=(4.0 * len(SWEEP_PANELS), 3.6))
+        draw_sweep(axes, result)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"sudden pushes for 0.5 s every 4 s, {where}, {result['seeds']} seeds x "
+                     f"{result['episode_s']:g} s (mean, 95% CI over seeds)", fontsize=10)
+        path = os.path.join(out_dir, "sweep.png")
+        save_figure(fig, path)
+        paths.append(path)
+    elif len(result["policies"]) > 1:
         if result["robot"] == "a1_biped":
             fig, ax = plt.subplots(figsize=(5, 3.5))
             draw_fall_bars(ax, result["runs"], f"biped impulses 100-150 N, {result['seeds']} "
                                                f"seeds x {result['episode_s']:g} s")
         else:
             fig, ax = plt.subplots(figsize=(7, 3.5))
-            draw_tracking(ax, result, result["runs"], f"{result['protocol']}, {where}, "
-                                                      f"{result['seeds']} seeds")
+            magnitude = f" {result['push_force_N'][0]:g} N" if swept else ""
+            draw_tracking(ax, result, result["runs"], f"{result['protocol']}{magnitude}, "
+                                                      f"{where}, {result['seeds']} seeds")
             ax.legend(fontsize=8, loc="lower left")
         path = os.path.join(out_dir, "comparison.png")
         save_figure(fig, path)
@@ -777,7 +868,9 @@ def main(args: Args) -> dict:
         args.command_vx = 1.0 if robot == "aliengo" else 0.0
     check_command((args.command_vx,), AliengoConfig() if robot == "aliengo" else A1BipedConfig(),
                   "--command-vx")
-    env = make_env(robot, args, EVAL_MAX_FORCE)
+    sudden = args.protocol == "sudden"
+    env = make_env(robot, args, max(EVAL_MAX_FORCE, *args.push_force) if sudden
+                   else EVAL_MAX_FORCE)
     check_sizes(env, policies, attackers, args)
     os.makedirs(args.out_dir, exist_ok=True)
 
@@ -788,6 +881,9 @@ def main(args: Args) -> dict:
     axes = ([None] if args.protocol != "biped-impulse"
             else (["x", "y"] if args.axis == "both" else [args.axis]))
     schedule_id = jnp.int32(SCHEDULE_IDS.get(args.protocol, 0))
+    # the sudden protocol's magnitudes, each a run per policy (None: the protocol has none)
+    magnitudes = list(args.push_force) if sudden else [None]
+    swept = sudden and tuple(args.push_force) != (DEFAULT_PUSH_FORCE,)
     print(f"evaluate: {robot}, protocol {args.protocol}, terrain {args.terrain}"
           f"{f' (difficulty {args.difficulty})' if args.terrain != 'flat' else ''}, "
           f"{args.seeds} seeds x {args.episode_s:g} s, command vx {args.command_vx:g} m/s, "
@@ -811,16 +907,25 @@ def main(args: Args) -> dict:
                            "are counted",
         "time_s": (np.arange(num_steps) + 1) * dt,
         "force_events_s": pushes,
+        "time_to_first_fall": ("time_to_first_fall_s: (step of the first fall + 1) x control_dt; "
+                               "an episode without a fall counts the episode length (censored "
+                               "there: its mean is the mean time to first fall restricted to "
+                               "the episode); episodes_without_fall counts those episodes"),
         "runs": [],
     }
+    if sudden:
+        result["push_force_N"] = magnitudes
     for i, (path, policy, label) in enumerate(zip(args.policy, policies, labels)):
         attacker = attackers[i] if attackers else None
         attacker_arrays = (mlp_arrays(attacker, attacker.meta["max_force"])
                            if attacker is not None else None)
-        for axis_name in axes:
+        for axis_name, magnitude in [(a, m) for a in axes for m in magnitudes]:
             started = time.time()
-            records = rollout(mlp_arrays(policy), attacker_arrays, schedule_id,
-                              jnp.int32(AXIS_IDS.get(axis_name, 0)), reset_keys, force_keys)
+            at_magnitude = magnitude is not None and magnitude != SUDDEN_FORCE
+            records = rollout(mlp_arrays(policy), attacker_arrays,
+                              jnp.int32(SUDDEN_AT_MAGNITUDE_ID) if at_magnitude else schedule_id,
+                              jnp.int32(AXIS_IDS.get(axis_name, 0)), reset_keys, force_keys,
+                              jnp.float32(magnitude if at_magnitude else SUDDEN_FORCE))
             records = jax.device_get(records)
             elapsed = time.time() - started
             per_seed, vx = episode_metrics(records, args.command_vx, dt, env.R_task_max,
@@ -832,15 +937,19 @@ def main(args: Args) -> dict:
                 "attacker": args.attacker[min(i, len(args.attacker) - 1)] if attacker else None,
                 "iteration": policy.meta.get("iteration"), "variant": policy.meta.get("variant"),
                 "per_seed": per_seed, "aggregate": aggregate,
+                "episodes_without_fall": int(args.seeds - per_seed["fell"].sum()),
                 "curve": {"vx_mean": mean, "vx_low": low, "vx_high": high,
                           "force_mean_N": np.linalg.norm(records["force"], axis=-1).mean(1)},
                 "wall_s": elapsed, "records": records,
             }
+            if sudden:
+                run["push_force_N"] = magnitude
             first = not result["runs"]
             result["runs"].append(run)
             a = aggregate
             ci = a["mean_vx"]["ci95"]
-            print(f"  {label}{' along ' + axis_name if axis_name else ''}: "
+            print(f"  {label}{' along ' + axis_name if axis_name else ''}"
+                  f"{f' at {magnitude:g} N' if swept else ''}: "
                   f"{args.seeds} episodes in {elapsed:.1f} s{' (with compile)' if first else ''}"
                   f"; vx {a['mean_vx']['mean']:.3f}"
                   f"{f' +- {ci:.3f}' if ci is not None else ''} m/s, tracking error "
@@ -856,8 +965,8 @@ def main(args: Args) -> dict:
     paths = [json_path] + write_figures(result, args.out_dir)
     if args.video:
         for run in result["runs"]:
-            suffix = f"_{run['axis']}" if run["axis"] else ""
-            video_path = os.path.join(args.out_dir, f"video_{file_label(run['label'])}{suffix}.mp4")
+            video_path = os.path.join(args.out_dir, f"video_{file_label(run['label'])}"
+                                                    f"{run_suffix(result, run)}.mp4")
             try:
                 render_video(env, run["records"]["qpos0"], run["records"]["force"][:, 0],
                              video_path, dt)

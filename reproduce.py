@@ -12,6 +12,13 @@ timing record into one folder.
     python reproduce.py --budget paper             # the paper's sizes (a GPU, days)
     python reproduce.py --budget tiny              # minutes: only proves the pipeline runs
     python reproduce.py --budget small --dry-run   # print the commands, run nothing
+    python reproduce.py robustness --policy ours=a/policy.npz ours=b/policy.npz \
+        baseline=c/policy.npz                      # the robustness protocol of issue 32
+
+`reproduce.py robustness` (docs/robustness_protocol.md) compares given policies grouped by
+variant, over their training seeds: learned attackers with eta held fixed (equally priced for
+every policy), sudden pushes at a sweep of magnitudes and the paper's continuous forces, into
+robustness.json, robustness.md and robustness.png.
 
 Each step runs the repo's own script as a subprocess (its progress lines go to this terminal).
 A step whose output already exists (a policy.npz of the asked iteration count, an
@@ -31,6 +38,8 @@ import subprocess
 import sys
 import time
 from typing import Optional
+
+from run_utils import UserError  # a bad flag: one line, exit code 2 (every program's)
 
 REPO = os.path.dirname(os.path.abspath(__file__))
 
@@ -110,16 +119,15 @@ class Args:
     """only rebuild the figures and summary.md from the evaluations there are"""
 
 
-class UserError(Exception):
-    """A bad flag: reported as one line, exit code 2."""
-
-
 @dataclasses.dataclass
 class Step:
     name: str
     command: list
     output: str  # the file whose existence means the step is done
     iterations: Optional[int] = None  # for policy files: the iteration the run must reach
+    # for a metrics.json: the values its fields must hold to count as this step's (an
+    # evaluation of other policies or attackers into the same folder is run again)
+    expect: Optional[dict] = None
 
 
 def run_name(budget: str, robot: str, variant: str) -> str:
@@ -232,11 +240,19 @@ def has_run_folder(step: Step) -> bool:
 
 
 def done(step: Step) -> bool:
-    """The step's output exists; for a training step, a policy at its iterations or past them
-    (a run continued longer is not trained again)."""
+    """The step's output exists; for a training or attack step, a policy or attacker at its
+    iterations or past them (a run continued longer is not trained again); for an evaluation
+    with expect, a metrics.json of those policies, attackers and sizes."""
     path = os.path.join(REPO, step.output)
     if not os.path.isfile(path):
         return False
+    if step.expect is not None:
+        try:
+            with open(path) as f:
+                recorded = json.load(f)
+        except (OSError, ValueError):
+            return False
+        return all(recorded.get(key) == value for key, value in step.expect.items())
     if step.iterations is None:
         return True
     import numpy as np
@@ -249,7 +265,8 @@ def done(step: Step) -> bool:
 
 
 def resumable(step: Step) -> Optional[str]:
-    """The checkpoint of a training step's run, if one was left by an earlier invocation."""
+    """The checkpoint of a training (or attack) step's run, if one was left by an earlier
+    invocation."""
     if step.iterations is None:
         return None
     checkpoint = os.path.join(os.path.dirname(step.output), "checkpoint.npz")
@@ -516,20 +533,43 @@ def main(args: Args) -> int:
         write_summary(args, where, out_dir)
         print("wrote " + ", ".join(figures + [os.path.join(out_dir, "summary.md")]), flush=True)
         return 0
-    previous = {}  # a step done by an earlier invocation keeps its recorded time
     record_path = os.path.join(out_dir, "reproduce.json")
-    if os.path.isfile(record_path):
-        with open(record_path) as f:
-            previous = {s["step"]: s for s in json.load(f).get("steps", []) if "wall_s" in s}
+    started = time.time()
+    timings, failed = run_steps(steps, args.force, previous_timings(record_path))
+    if failed:
+        write_record(args, out_dir, timings, time.time() - started, complete=False)
+        return 1
+    figures = build_figures(args, where, out_dir)
+    write_summary(args, where, out_dir)
+    total = time.time() - started
+    write_record(args, out_dir, timings, total, complete=True)
+    print(f"done in {total / 60:.1f} min: " + ", ".join(figures + [
+        os.path.join(out_dir, "summary.md"), os.path.join(out_dir, "reproduce.json")]), flush=True)
+    return 0
+
+
+def previous_timings(record_path: str) -> dict:
+    """{step name: its timing record} of the steps an earlier invocation ran (a step done then
+    keeps its recorded time)."""
+    if not os.path.isfile(record_path):
+        return {}
+    with open(record_path) as f:
+        return {s["step"]: s for s in json.load(f).get("steps", []) if "wall_s" in s}
+
+
+def run_steps(steps: list, force: bool, previous: dict) -> tuple[list, Optional[str]]:
+    """Runs the steps in order, each its program as a subprocess, skipping those done (unless
+    force); a stopped training or attack continues from its checkpoint. Prints a progress line
+    per step. Returns (timings, the name of the step that failed or None); a failure stops."""
     timings = []
     started = time.time()
     for i, step in enumerate(steps, 1):
-        if not args.force and done(step):
+        if not force and done(step):
             print(f"[{i}/{len(steps)}] {step.name}: done already ({step.output})", flush=True)
             timings.append(dict(previous.get(step.name, {"step": step.name}), skipped=True))
             continue
         checkpoint = resumable(step)
-        if checkpoint and not args.force:  # a training run stopped before its last iteration
+        if checkpoint and not force:  # a training run stopped before its last iteration
             step = dataclasses.replace(step, command=step.command + ["--resume", checkpoint])
         elif has_run_folder(step):  # rerun or unfinished: the old folder is moved aside
             step = dataclasses.replace(step, command=step.command + ["--start-over"])
@@ -542,17 +582,10 @@ def main(args: Args) -> int:
         print(f"[{i}/{len(steps)}] {step.name}: exit {code} after {elapsed:.0f} s "
               f"({(time.time() - started) / 60:.1f} min in all)", flush=True)
         if code != 0:
-            write_record(args, out_dir, timings, time.time() - started, complete=False)
             print(f"error: step '{step.name}' failed (exit {code}); fix it and rerun: finished "
                   f"steps are skipped", file=sys.stderr)
-            return 1
-    figures = build_figures(args, where, out_dir)
-    write_summary(args, where, out_dir)
-    total = time.time() - started
-    write_record(args, out_dir, timings, total, complete=True)
-    print(f"done in {total / 60:.1f} min: " + ", ".join(figures + [
-        os.path.join(out_dir, "summary.md"), os.path.join(out_dir, "reproduce.json")]), flush=True)
-    return 0
+            return timings, step.name
+    return timings, None
 
 
 def write_summary(args: Args, where: dict, out_dir: str):
@@ -572,9 +605,605 @@ def write_record(args: Args, out_dir: str, timings: list, total_s: float, comple
         json.dump(record, f, indent=1)
 
 
+# ---------------------------------------------------------------------------------------------
+# The robustness protocol (issue 32): attackers of one fixed price, sudden pushes of growing
+# magnitude, the paper's continuous forces; variants compared over their training seeds
+# ---------------------------------------------------------------------------------------------
+
+# The metrics the figure draws: (per-episode metric of evaluate.py, title, unit)
+ROBUSTNESS_METRICS = (("fell", "episodes with a fall", "fraction of episodes"),
+                      ("time_to_first_fall_s", "time to first fall", "s (no fall: episode length)"),
+                      ("tracking_error", "tracking error", "|vx - command| (m/s)"),
+                      ("mean_cost", "cost C", "mean cost per step"))
+# also in the table and the JSON: the applied force (the attacker's choice under attack)
+ROBUSTNESS_TABLE_METRICS = ROBUSTNESS_METRICS + (("mean_force_N", "applied force", "N"),)
+INTERVALS = {
+    "over_training_seeds": "variants: mean over the variant's policies (its training seeds, n = "
+                           "policies) of each policy's mean over its evaluation episodes; "
+                           "+- the 95% Student t half-width over those policies, "
+                           "t_{0.975, n-1} s / sqrt(n) (none with one policy); p: Welch's "
+                           "t-test of the policies' means against the reference variant's",
+    "over_evaluation_episodes": "policies: mean and 95% Student t half-width over one policy's "
+                                "evaluation episodes (under attack, its episodes against all "
+                                "its attackers pooled): the spread of one policy's evaluation, "
+                                "not a comparison between variants",
+}
+VARIANT_NAME = "letters, digits, _ . -"
+
+
+@dataclasses.dataclass
+class RobustnessArgs:
+    policy: tuple[str, ...] = ()
+    """the policies, each VARIANT=PATH (a variant's several policies are its training seeds),
+    or PATH alone: the variant its policy.npz records (the Aliengo's only)"""
+    eta: tuple[float, ...] = (0.5, 1.0, 2.0)
+    """the attackers' fixed prices of force (attack_disturber.py --fixed-eta --eta): cost per
+    unit of ||d|| = force / --attack-max-force, the same for every policy"""
+    attacker_seeds: tuple[int, ...] = (1, 2)
+    """attack_disturber.py --seed: one attacker per policy, eta and seed"""
+    attack_sizes: tuple[int, int, int] = (128, 24, 100)
+    """each attacker's num_envs, rollout_length and iterations: the cpu budget's (minutes each
+    on this 2-core CPU, docs/robustness_protocol.md); the paper's are 4096 100 500"""
+    attack_max_force: float = 100.0
+    """the attackers' force bound, N"""
+    push_force: tuple[float, ...] = (50.0, 75.0, 100.0, 125.0, 150.0)
+    """the sudden pushes' magnitudes, N (0.5 s every 4 s; evaluate.py --push-force)"""
+    seeds: int = 32
+    """evaluation episodes per policy and condition (the paper: 32)"""
+    episode_s: float = 20.0
+    """evaluation episode length, s"""
+    terrain: str = "flat"
+    """the floor of the attackers' training and of every evaluation: flat or one tile type"""
+    difficulty: float = 0.5
+    """difficulty of a tile-type --terrain"""
+    eval_seed: int = 0
+    """evaluate.py --seed"""
+    reference: str = "ours"
+    """the variant every other is tested against (Welch's t-test)"""
+    out_dir: str = os.path.join("runs", "robustness")
+    """robustness.json, robustness.md, robustness.png and the evaluations (eval/); the
+    attackers go to runs/robustness__{variant}__{hash}__eta{eta}__seed{seed}/"""
+    dry_run: bool = False
+    """print the commands (marking those done) and exit"""
+    force: bool = False
+    """rerun steps whose outputs exist"""
+    report_only: bool = False
+    """only rebuild robustness.json, .md and .png from the evaluations there are"""
+
+
+def read_policy_meta(path: str) -> dict:
+    """The __meta__ of the policy file at path (relative to the repository)."""
+    import numpy as np
+
+    try:
+        with np.load(os.path.join(REPO, path), allow_pickle=False) as data:
+            return json.loads(str(data["__meta__"]))
+    except Exception:
+        raise UserError(f"--policy: {path} is not a policy file (policy.npz of "
+                        f"hinf_ppo_aliengo.py)") from None
+
+
+def policy_variants(specs) -> list:
+    """[(variant, path), ...] from --policy's VARIANT=PATH (or PATH: the file's variant)."""
+    import re
+
+    pairs, seen = [], {}
+    for spec in specs:
+        variant, equals, path = spec.partition("=")
+        if not equals:
+            variant, path = "", spec
+        if not path:
+            raise UserError(f"--policy: {spec!r} names no file (VARIANT=PATH or PATH)")
+        if not os.path.isfile(os.path.join(REPO, path)):
+            raise UserError(f"--policy: no policy file at {path}")
+        meta = read_policy_meta(path)
+        if meta.get("robot") != "aliengo":
+            raise UserError(f"--policy: {path} is a {meta.get('robot')} policy; the protocol's "
+                            f"attackers, pushes and forces are the Aliengo's")
+        if not equals:
+            variant = meta.get("variant") or ""
+            if not variant:
+                raise UserError(f"--policy: {path} records no variant; give VARIANT={path}")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", variant):
+            raise UserError(f"--policy: a variant name is {VARIANT_NAME}, got {variant!r}")
+        with open(os.path.join(REPO, path), "rb") as f:
+            content = f.read()
+        if content in seen:
+            raise UserError(f"--policy: {path} is given twice (the same policy file)")
+        seen[content] = path
+        pairs.append((variant, path))
+    return pairs
+
+
+def policy_labels(pairs: list) -> list:
+    """VARIANT.K for the K-th policy of each variant (from 1), in the order given."""
+    counts, labels = {}, []
+    for variant, _ in pairs:
+        counts[variant] = counts.get(variant, 0) + 1
+        labels.append(f"{variant}.{counts[variant]}")
+    return labels
+
+
+def attacker_run_name(variant: str, policy: str, eta: float, seed: int,
+                      args: RobustnessArgs) -> str:
+    """runs/ folder of one attacker: the hash covers the policy file's bytes and everything of
+    the attack but eta, its seed and its iterations (a longer attack continues the shorter)."""
+    import hashlib
+
+    digest = hashlib.sha1()
+    with open(os.path.join(REPO, policy), "rb") as f:
+        digest.update(f.read())
+    digest.update(json.dumps([args.attack_sizes[0], args.attack_sizes[1],
+                              float(args.attack_max_force), args.terrain,
+                              float(args.difficulty)]).encode())
+    return f"robustness__{variant}__{digest.hexdigest()[:10]}__eta{eta:g}__seed{seed}"
+
+
+def validate_robustness(args: RobustnessArgs) -> list:
+    """The flags' own checks (each step's program checks the rest before the first step):
+    [(variant, path), ...]."""
+    import math
+
+    from run_utils import check_seed, output_problem
+
+    if not args.policy:
+        raise UserError("--policy: give the policies, each VARIANT=PATH")
+    for name in ("eta", "attacker_seeds", "push_force"):
+        values = getattr(args, name)
+        if not values or len(set(values)) != len(values):
+            raise UserError(f"--{name.replace('_', '-')}: give one or more different values, "
+                            f"got {' '.join(map(str, values)) or 'none'}")
+    for eta in args.eta:
+        if not (math.isfinite(eta) and eta > 0.0):
+            raise UserError(f"--eta: must be positive and finite, got {eta}")
+    for seed in args.attacker_seeds:
+        check_seed(seed, "attacker_seeds")
+    check_seed(args.eval_seed, "eval_seed")
+    if min(args.attack_sizes) < 1:
+        raise UserError(f"--attack-sizes: num_envs, rollout_length and iterations must be >= "
+                        f"1, got {' '.join(map(str, args.attack_sizes))}")
+    problem = output_problem(args.out_dir, folder=True)
+    if problem:
+        raise UserError(f"--out-dir: {problem}")
+    pairs = policy_variants(args.policy)
+    variants = {variant for variant, _ in pairs}
+    if args.reference not in variants:
+        raise UserError(f"--reference: no policy of variant {args.reference!r}; the variants "
+                        f"are {', '.join(sorted(variants))}")
+    return pairs
+
+
+def robustness_plan(args: RobustnessArgs, pairs: list) -> tuple[list, dict]:
+    """The steps in order (the pushes and forces first, then per eta and attacker seed its
+    attackers and their evaluation) and where their results are."""
+    py = sys.executable
+    labels = policy_labels(pairs)
+    paths = [path for _, path in pairs]
+    envs, rollout, iterations = args.attack_sizes
+    steps = []
+    where = {"labels": labels, "variants": {label: v for label, (v, _) in zip(labels, pairs)},
+             "policies": dict(zip(labels, paths)), "sudden": None, "continuous": None,
+             "attack": {}, "attackers": {}}
+
+    def evaluation(name: str, protocol: str, flags: list, attackers: tuple = ()) -> str:
+        out = os.path.join(args.out_dir, "eval", name)
+        command = [py, "evaluate.py", "--policy", *paths, "--labels", *labels,
+                   "--protocol", protocol, *flags, "--terrain", args.terrain,
+                   "--difficulty", str(args.difficulty), "--seeds", str(args.seeds),
+                   "--episode-s", str(args.episode_s), "--seed", str(args.eval_seed),
+                   "--out-dir", out]
+        # the recorded fields that make an existing metrics.json this step's
+        expect = {"protocol": protocol, "policies": paths, "labels": labels,
+                  "attackers": list(attackers), "seeds": args.seeds,
+                  "episode_s": float(args.episode_s), "terrain": args.terrain,
+                  "difficulty": float(args.difficulty), "seed": args.eval_seed}
+        if protocol == "sudden":
+            expect["push_force_N"] = [float(f) for f in args.push_force]
+        metrics = os.path.join(out, "metrics.json")
+        steps.append(Step(f"evaluate {name}", command, metrics, expect=expect))
+        return metrics
+
+    where["sudden"] = evaluation("sudden_sweep", "sudden", [
+        "--push-force", *(f"{f:g}" for f in args.push_force)])
+    where["continuous"] = evaluation("continuous", "continuous", [])
+    for eta in args.eta:
+        for seed in args.attacker_seeds:
+            attackers = []
+            for label, (variant, path) in zip(labels, pairs):
+                name = attacker_run_name(variant, path, eta, seed, args)
+                attacker = os.path.join("runs", name, "attacker.npz")
+                steps.append(Step(f"attack {label} (eta {eta:g}, seed {seed})", [
+                    py, "attack_disturber.py", "--policy", path, "--fixed-eta", "--eta",
+                    str(eta), "--seed", str(seed), "--max-force", str(args.attack_max_force),
+                    "--num-envs", str(envs), "--rollout-length", str(rollout),
+                    "--iterations", str(iterations), "--terrain", args.terrain,
+                    "--terrain-difficulty", str(args.difficulty), "--run-name", name],
+                    attacker, iterations))
+                attackers.append(attacker)
+                where["attackers"][(label, eta, seed)] = attacker
+            where["attack"][(eta, seed)] = evaluation(
+                f"attack_eta{eta:g}_seed{seed}", "attack", ["--attacker", *attackers],
+                tuple(attackers))
+    return steps, where
+
+
+def welch_p(a, b) -> Optional[float]:
+    """Two-sided p-value of Welch's t-test (unequal variances) of the means of a and b; None
+    with fewer than two values in either or no spread in both."""
+    import warnings
+
+    import numpy as np
+    from scipy import stats
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.size < 2 or b.size < 2 or a.var(ddof=1) + b.var(ddof=1) == 0.0:
+        return None
+    with warnings.catch_warnings():  # policies of one variant may agree exactly (all fell)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def compare_variants(values: dict, reference: str) -> dict:
+    """{variant: [one value per policy (training seed)]} -> {variant: mean, ci95, low, high,
+    std, n (over training seeds: evaluate.confidence_interval) and welch_p against the
+    reference variant (None for the reference itself)}."""
+    import evaluate
+
+    out = {}
+    for variant, per_policy in values.items():
+        stats_ = evaluate.confidence_interval(per_policy)
+        stats_["welch_p"] = (None if variant == reference or reference not in values
+                             else welch_p(per_policy, values[reference]))
+        out[variant] = stats_
+    return out
+
+
+def load_metrics(path: Optional[str]) -> Optional[dict]:
+    full = os.path.join(REPO, path) if path else ""
+    if not path or not os.path.isfile(full):
+        return None
+    with open(full) as f:
+        return json.load(f)
+
+
+def robustness_conditions(where: dict) -> list:
+    """[(protocol, x, {label: [runs]}), ...] of the evaluations there are: x the push magnitude
+    (N) of the sudden sweep, None for the continuous forces, the eta of the attackers (the runs
+    of a label: one per attacker seed)."""
+    conditions = []
+    sweep = load_metrics(where["sudden"])
+    if sweep is not None:
+        for magnitude in sweep["push_force_N"]:
+            conditions.append(("sudden", magnitude, {
+                run["label"]: [run] for run in sweep["runs"]
+                if run["push_force_N"] == magnitude}))
+    continuous = load_metrics(where["continuous"])
+    if continuous is not None:
+        conditions.append(("continuous", None, {run["label"]: [run]
+                                                for run in continuous["runs"]}))
+    by_eta = {}
+    for (eta, _), path in where["attack"].items():
+        result = load_metrics(path)
+        if result is not None:
+            for run in result["runs"]:
+                by_eta.setdefault(eta, {}).setdefault(run["label"], []).append(run)
+    conditions += [("attack", eta, runs) for eta, runs in by_eta.items()]
+    return conditions
+
+
+def summarise_condition(runs_by_label: dict, where: dict, reference: str) -> dict:
+    """One condition's per-policy metrics (intervals over its evaluation episodes) and
+    per-variant metrics (intervals over training seeds, Welch p against the reference)."""
+    import numpy as np
+
+    import evaluate
+
+    policies = {}
+    for label, runs in runs_by_label.items():
+        entry = {"variant": where["variants"].get(label), "policy": runs[0]["policy"],
+                 "attackers": [run["attacker"] for run in runs if run.get("attacker")],
+                 "episodes": sum(len(run["per_seed"]["fell"]) for run in runs)}
+        for name, _, _ in ROBUSTNESS_TABLE_METRICS:
+            pooled = np.concatenate([np.asarray(run["per_seed"][name], np.float64)
+                                     for run in runs])
+            ci = evaluate.confidence_interval(pooled)
+            entry[name] = {"mean": ci["mean"], "ci95_over_episodes": ci["ci95"], "n": ci["n"]}
+        policies[label] = entry
+    variants = {}
+    for name, _, _ in ROBUSTNESS_TABLE_METRICS:
+        values = {}
+        for entry in policies.values():
+            values.setdefault(entry["variant"], []).append(entry[name]["mean"])
+        for variant, stats_ in compare_variants(values, reference).items():
+            variants.setdefault(variant, {"n_policies": stats_["n"]})[name] = {
+                "mean": stats_["mean"], "ci95_over_training_seeds": stats_["ci95"],
+                "low": stats_["low"], "high": stats_["high"], "std": stats_["std"],
+                "welch_p_vs_reference": stats_["welch_p"]}
+    return {"variants": variants, "policies": policies}
+
+
+def commit_and_date() -> tuple[str, str]:
+    """The checkout's short commit (with '+changes' for uncommitted changes to tracked files)
+    and the date, UTC."""
+    def git(*command):
+        try:
+            return subprocess.run(["git", *command], cwd=REPO, capture_output=True, text=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    if git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+changes"
+    return commit, time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+
+
+def robustness_report(args: RobustnessArgs, where: dict, steps_timing: list) -> dict:
+    commit, date = commit_and_date()
+    conditions = []
+    for protocol, x, runs in robustness_conditions(where):
+        condition = {"protocol": protocol}
+        if protocol == "sudden":
+            condition["push_force_N"] = x
+        elif protocol == "attack":
+            condition["eta"] = x
+            condition["attacker_max_force_N"] = args.attack_max_force
+        conditions.append(condition | summarise_condition(runs, where, args.reference))
+    return {
+        "what": "The robustness protocol of issue 32: attackers of a fixed eta (equally priced "
+                "for every policy), sudden pushes of growing magnitude for 0.5 s every 4 s, "
+                "the paper's continuous 0-100 N forces (Section 5.1)",
+        "commit": commit, "date": date, "reference": args.reference,
+        "intervals": INTERVALS,
+        "variants": {variant: [where["policies"][label] for label in where["labels"]
+                               if where["variants"][label] == variant]
+                     for variant in dict.fromkeys(where["variants"].values())},
+        "labels": where["policies"],
+        "sizes": {"eta": list(args.eta), "attacker_seeds": list(args.attacker_seeds),
+                  "attack_num_envs": args.attack_sizes[0],
+                  "attack_rollout_length": args.attack_sizes[1],
+                  "attack_iterations": args.attack_sizes[2],
+                  "attack_max_force_N": args.attack_max_force,
+                  "push_force_N": list(args.push_force), "seeds": args.seeds,
+                  "episode_s": args.episode_s, "terrain": args.terrain,
+                  "difficulty": args.difficulty, "eval_seed": args.eval_seed},
+        "conditions": conditions,
+        "steps": steps_timing,
+    }
+
+
+def condition_name(condition: dict) -> str:
+    if condition["protocol"] == "sudden":
+        return f"sudden {condition['push_force_N']:g} N"
+    if condition["protocol"] == "attack":
+        return f"attack, eta {condition['eta']:g}"
+    return "continuous 0-100 N"
+
+
+def format_value(value: dict, interval: str, digits: int, with_p: bool = False) -> str:
+    if value["mean"] is None:
+        return "-"
+    text = f"{value['mean']:.{digits}f}"
+    if value[interval] is not None:
+        text += f" ± {value[interval]:.{digits}f}"
+    p = value.get("welch_p_vs_reference")
+    if with_p and p is not None:
+        text += f" (p {p:.2g})"
+    return text
+
+
+ROBUSTNESS_DIGITS = {"fell": 2, "time_to_first_fall_s": 1, "tracking_error": 3, "mean_cost": 3,
+                     "mean_force_N": 1}
+ROBUSTNESS_COLUMNS = {"fell": "fell (fraction of episodes)",
+                      "time_to_first_fall_s": "time to first fall (s; no fall: the episode)",
+                      "tracking_error": "tracking error (m/s)", "mean_cost": "cost C per step",
+                      "mean_force_N": "applied force, mean over the episode (N)"}
+
+
+def sentence(text: str) -> str:
+    return text[:1].upper() + text[1:] + "."
+
+
+def robustness_markdown(report: dict) -> str:
+    header = ("| condition | {what} | n | " + " | ".join(
+        ROBUSTNESS_COLUMNS[name] for name, _, _ in ROBUSTNESS_TABLE_METRICS) + " |")
+    rule = "| --- | --- | ---: | " + " | ".join("---:" for _ in ROBUSTNESS_TABLE_METRICS) + " |"
+    lines = [f"# Robustness protocol ({report['commit']}, {report['date']})", "",
+             report["what"] + ". Each policy meets the same evaluation episodes (seeds) in "
+             "every condition.", "",
+             "Variants: " + "; ".join(f"{variant}: {', '.join(paths)}"
+                                      for variant, paths in report["variants"].items()) + ".",
+             "", f"Sizes: {json.dumps(report['sizes'])}", "",
+             f"## Variants: mean ± 95% t-interval over training seeds (n policies); "
+             f"p: Welch's t-test against {report['reference']}", "",
+             sentence(INTERVALS["over_training_seeds"]), "",
+             header.format(what="variant"), rule]
+    for condition in report["conditions"]:
+        for variant, values in condition["variants"].items():
+            lines.append(f"| {condition_name(condition)} | {variant} | {values['n_policies']} | "
+                         + " | ".join(format_value(values[name], "ci95_over_training_seeds",
+                                                   ROBUSTNESS_DIGITS[name], with_p=True)
+                                      for name, _, _ in ROBUSTNESS_TABLE_METRICS) + " |")
+    lines += ["", "## Policies: mean ± 95% t-interval over one policy's evaluation episodes "
+                  "(n episodes), not a comparison between variants", "",
+              sentence(INTERVALS["over_evaluation_episodes"]), "",
+              header.format(what="policy").replace("| n |", "| episodes |"), rule]
+    for condition in report["conditions"]:
+        for label, values in condition["policies"].items():
+            lines.append(f"| {condition_name(condition)} | {label} ({values['policy']}) | "
+                         f"{values['episodes']} | "
+                         + " | ".join(format_value(values[name], "ci95_over_episodes",
+                                                   ROBUSTNESS_DIGITS[name])
+                                      for name, _, _ in ROBUSTNESS_TABLE_METRICS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def robustness_figure(report: dict, path: str) -> Optional[str]:
+    """Rows: ROBUSTNESS_METRICS; columns: the attackers against eta, the sudden pushes against
+    their magnitude, the continuous forces; one line per variant (mean over its policies, bars
+    the 95% t-interval over training seeds)."""
+    import numpy as np
+
+    import evaluate
+
+    columns = [p for p in ("attack", "sudden", "continuous")
+               if any(c["protocol"] == p for c in report["conditions"])]
+    if not columns:
+        return None
+    plt = evaluate._pyplot()
+    variants = list(report["variants"])
+    colours = {v: evaluate.COLOURS[k % len(evaluate.COLOURS)] for k, v in enumerate(variants)}
+    fig, axes = plt.subplots(len(ROBUSTNESS_METRICS), len(columns), squeeze=False,
+                             figsize=(4.2 * len(columns), 2.6 * len(ROBUSTNESS_METRICS) + 1.0))
+    for j, protocol in enumerate(columns):
+        conditions = [c for c in report["conditions"] if c["protocol"] == protocol]
+        key = {"attack": "eta", "sudden": "push_force_N"}.get(protocol)
+        if key:
+            conditions.sort(key=lambda c: c[key])
+        for i, (name, title, unit) in enumerate(ROBUSTNESS_METRICS):
+            ax = axes[i][j]
+            for k, variant in enumerate(variants):
+                points = [(c[key] if key else 0.0, c["variants"][variant][name])
+                          for c in conditions if variant in c["variants"]]
+                if not points:
+                    continue
+                shift = k - (len(variants) - 1) / 2
+                if protocol == "attack":  # a log axis: shifted by a factor
+                    xs = [x * 2 ** (0.04 * shift) for x, _ in points]
+                elif protocol == "sudden":
+                    xs = [x + 1.5 * shift for x, _ in points]
+                else:
+                    xs = [k]
+                ax.errorbar(xs, [v["mean"] for _, v in points],
+                            yerr=[v["ci95_over_training_seeds"] or 0.0 for _, v in points],
+                            color=colours[variant], marker="o", capsize=3, label=variant,
+                            ls="-" if key else "none")
+            if protocol == "attack":
+                ax.set_xscale("log", base=2)
+                etas = sorted({c["eta"] for c in conditions})
+                ax.set_xticks(etas, [f"{eta:g}" for eta in etas])
+                ax.minorticks_off()
+                ax.set_xlabel(f"the attackers' fixed eta (price per unit ||d|| = "
+                              f"|force| / {report['sizes']['attack_max_force_N']:g} N)",
+                              fontsize=8)
+            elif protocol == "sudden":
+                ax.set_xlabel("push magnitude (N), 0.5 s every 4 s", fontsize=8)
+            else:
+                ax.set_xticks(range(len(variants)), variants, fontsize=8)
+                ax.set_xlim(-0.7, len(variants) - 0.3)
+                ax.set_xlabel("continuous forces, uniform 0-100 N every step", fontsize=8)
+            if name == "fell":
+                ax.set_ylim(-0.05, 1.05)
+            elif name == "time_to_first_fall_s":
+                ax.set_ylim(0.0, report["sizes"]["episode_s"] * 1.05)
+            else:  # non-negative: an interval below 0 is cut at the axis
+                ax.set_ylim(bottom=0.0)
+            ax.set_ylabel(f"{title}\n{unit}", fontsize=8)
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title({"attack": "learned attackers, eta held fixed",
+                              "sudden": "sudden pushes",
+                              "continuous": "continuous forces (Section 5.1)"}[protocol],
+                             fontsize=10)
+    handles, labels = [], []
+    for ax in np.ravel(axes):
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            if label not in labels:
+                handles.append(handle)
+                labels.append(label)
+    n = {v: report["conditions"][0]["variants"].get(v, {}).get("n_policies", "?")
+         for v in variants}
+    fig.legend(handles, [f"{label} ({n.get(label, '?')} "
+                         f"{'policy' if n.get(label) == 1 else 'policies'})"
+                         for label in labels],
+               loc="upper center", ncol=min(len(labels), 4), fontsize=9, frameon=False)
+    sizes = report["sizes"]
+    fig.text(0.5, 0.005, f"mean over each variant's policies (training seeds); bars: 95% "
+                         f"t-interval over training seeds (none with one policy). "
+                         f"{sizes['seeds']} episodes x {sizes['episode_s']:g} s per policy and "
+                         f"condition on {sizes['terrain']}; attackers "
+                         f"{sizes['attack_num_envs']} envs x {sizes['attack_rollout_length']} "
+                         f"steps x {sizes['attack_iterations']} iterations, seeds "
+                         f"{', '.join(map(str, sizes['attacker_seeds']))}.\n"
+                         f"commit {report['commit']}, {report['date']}",
+             ha="center", va="bottom", fontsize=7)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.96))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_robustness(args: RobustnessArgs, where: dict, steps_timing: list) -> list:
+    """robustness.json, robustness.md and robustness.png in --out-dir from the evaluations
+    there are; their paths."""
+    import evaluate
+
+    report = robustness_report(args, where, steps_timing)
+    os.makedirs(os.path.join(REPO, args.out_dir), exist_ok=True)
+    paths = [os.path.join(args.out_dir, name) for name in
+             ("robustness.json", "robustness.md", "robustness.png")]
+    with open(os.path.join(REPO, paths[0]), "w") as f:
+        json.dump(evaluate.to_json(report), f, indent=1)
+    with open(os.path.join(REPO, paths[1]), "w") as f:
+        f.write(robustness_markdown(report))
+    if robustness_figure(report, os.path.join(REPO, paths[2])) is None:
+        paths.pop()
+    return paths
+
+
+def robustness_main(args: RobustnessArgs) -> int:
+    pairs = validate_robustness(args)
+    steps, where = robustness_plan(args, pairs)
+    check_steps(steps)
+    attack_steps = [s for s in steps if "attack_disturber.py" in s.command[1]]
+    print(f"robustness: {len(pairs)} policies of {len(set(v for v, _ in pairs))} variants; "
+          f"{len(attack_steps)} attackers ({len(args.eta)} eta x {len(args.attacker_seeds)} "
+          f"seeds x {len(pairs)} policies) of {' x '.join(map(str, args.attack_sizes))}, "
+          f"{len(steps) - len(attack_steps)} evaluations; "
+          f"{sum(done(s) for s in steps)} of {len(steps)} steps done -> {args.out_dir}",
+          flush=True)
+    if args.dry_run:
+        for step in steps:
+            print(f"# {step.name}{' (done)' if done(step) else ''}\n{shell_line(step.command)}")
+        return 0
+    record = os.path.join(REPO, args.out_dir, "robustness.json")
+    previous = previous_timings(record)
+    failed = None
+    if args.report_only:
+        timings = list(previous.values())
+    else:
+        started = time.time()
+        timings, failed = run_steps(steps, args.force, previous)
+        if not failed:
+            print(f"robustness: steps done in {(time.time() - started) / 60:.1f} min",
+                  flush=True)
+    # after a failure too: the report of the evaluations there are (a rerun goes on)
+    print("wrote " + ", ".join(write_robustness(args, where, timings)), flush=True)
+    return 1 if failed else 0
+
+
+def robustness_cli(argv: list) -> int:
+    """python reproduce.py robustness [flags]: the exit code (2 after one line for a mistake)."""
+    import run_utils
+
+    args = run_utils.parse_flags(RobustnessArgs, argv, prog="reproduce.py robustness",
+                                 description="The robustness protocol of issue 32: attackers "
+                                             "of fixed eta, a sweep of sudden pushes, the "
+                                             "continuous forces; variants compared over their "
+                                             "training seeds (docs/robustness_protocol.md).")
+    try:
+        return robustness_main(args)
+    except UserError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
 def cli(argv: Optional[list[str]] = None) -> int:
     import tyro
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["robustness"]:
+        return robustness_cli(argv[1:])
     args = tyro.cli(Args, args=argv, description=__doc__.splitlines()[0])
     try:
         return main(args)

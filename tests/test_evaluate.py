@@ -181,6 +181,49 @@ def test_attack_force_is_the_attackers_clipped_mean(files, tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 
+def test_sudden_sweep_pushes_every_magnitude_the_same_ways():
+    """--push-force: each magnitude's pushes come at the same steps and in the same directions
+    (per push and seed) as the paper's 150 N, only their size differs; 150 N itself stays on
+    the constant-magnitude branch."""
+    n, steps = 64, 430  # two pushes (4 s and 8 s)
+    _, rngs = evaluate.seed_keys(0, n)
+    heading = jnp.zeros(n)
+
+    def forces(schedule_id, magnitude):
+        fn = jax.jit(jax.vmap(lambda t: evaluate.scheduled_force(
+            jnp.int32(schedule_id), t, rngs, heading, jnp.int32(0), evaluate.CONTROL_DT,
+            jnp.float32(magnitude))))
+        return np.asarray(fn(jnp.arange(steps)))
+
+    paper = forces(evaluate.SCHEDULE_IDS["sudden"], 150.0)
+    active = active_steps(200, 25, steps)
+    for magnitude in (50.0, 75.0, 125.0, 150.0):
+        swept = forces(evaluate.SUDDEN_AT_MAGNITUDE_ID, magnitude)
+        assert np.all(swept[~active] == 0.0)
+        np.testing.assert_allclose(np.linalg.norm(swept[active], axis=-1), magnitude, rtol=1e-5)
+        np.testing.assert_allclose(swept / magnitude, paper / 150.0, atol=1e-6)
+    # the constant branch ignores the runtime magnitude
+    np.testing.assert_array_equal(forces(evaluate.SCHEDULE_IDS["sudden"], 50.0), paper)
+
+
+def test_time_to_first_fall_on_a_hand_made_case():
+    """(step of the first fall + 1) x dt; the episode length without a fall; the first of
+    several falls (the biped); a fall on the first and on the last step."""
+    dt, steps = 0.02, 6
+    fell = np.zeros((steps, 4))
+    fell[0, 0] = 1.0  # on the first step: 0.02 s
+    fell[2, 1] = fell[4, 1] = 1.0  # twice: the first, at step 2, counts (0.06 s)
+    fell[5, 2] = 1.0  # on the last step: 0.12 s, the episode length, but a fall
+    records = {"vx": np.ones((steps, 4)), "cost": np.zeros((steps, 4)),
+               "task_reward": np.zeros((steps, 4)), "fell": fell,
+               "stood_up": np.zeros((steps, 4)), "force": np.zeros((steps, 4, 3))}
+    for stop_at_fall in (True, False):
+        per_seed, _ = evaluate.episode_metrics(records, 1.0, dt, 1.0, stop_at_fall)
+        np.testing.assert_allclose(per_seed["time_to_first_fall_s"], [0.02, 0.06, 0.12, 0.12])
+        np.testing.assert_array_equal(per_seed["fell"], [1.0, 1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(per_seed["falls"], [1.0, 2.0, 1.0, 0.0])
+
+
 def test_fall_counting_on_a_constructed_trajectory():
     fell = np.array([
         [0, 0, 0],
@@ -296,6 +339,61 @@ def test_sudden_end_to_end_records_the_schedule(files, tmp_path):
                                   result["runs"][1]["records"]["force"])
     np.testing.assert_allclose(saved["runs"][0]["per_seed"]["mean_vx"],
                                saved["runs"][1]["per_seed"]["mean_vx"])
+
+
+def test_sudden_sweep_end_to_end(files, tmp_path):
+    """A sweep of two magnitudes: a run per policy and magnitude on the same seeds and push
+    directions, time to first fall per episode, files named by magnitude, sweep.png; the
+    150 N runs equal the paper's default run."""
+    out = str(tmp_path / "sweep")
+    result = evaluate.main(evaluate.Args(
+        policy=(files["a"],), labels=("zero",), protocol="sudden", push_force=(50.0, 150.0),
+        seeds=3, episode_s=4.6, out_dir=out))
+    saved = check_outputs(out, ["metrics.json", "tracking_zero_50N.png",
+                                "tracking_zero_150N.png", "sweep.png"])
+    assert saved["push_force_N"] == [50.0, 150.0]
+    assert [(r["label"], r["push_force_N"]) for r in saved["runs"]] == [("zero", 50.0),
+                                                                         ("zero", 150.0)]
+    forces = [r["records"]["force"][200:225] for r in result["runs"]]  # the push at 4 s
+    np.testing.assert_allclose(np.linalg.norm(forces[0], axis=-1), 50.0, rtol=1e-4)
+    np.testing.assert_allclose(forces[0] / 50.0, forces[1] / 150.0, atol=1e-5)
+    for run in saved["runs"]:
+        ttf = np.asarray(run["per_seed"]["time_to_first_fall_s"])
+        assert np.all((ttf > 0.0) & (ttf <= 4.6 + 1e-9))
+        fell = np.asarray(run["per_seed"]["fell"])
+        assert run["episodes_without_fall"] == int(np.sum(fell == 0.0))
+        np.testing.assert_allclose(ttf[fell == 0.0], 4.6)  # censored at the episode
+        assert np.all(ttf[fell > 0.0] < 4.6)  # (no fall on the last step here)
+    default = evaluate.main(evaluate.Args(policy=(files["a"],), labels=("zero",),
+                                          protocol="sudden", seeds=3, episode_s=4.6,
+                                          out_dir=str(tmp_path / "default")))
+    assert "push_force_N" in default and default["push_force_N"] == [150.0]
+    for name, values in default["runs"][0]["per_seed"].items():
+        np.testing.assert_array_equal(values, result["runs"][1]["per_seed"][name], err_msg=name)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (dict(protocol="continuous", push_force=(50.0,)), "--push-force: only used with --protocol "
+                                                      "sudden, not continuous"),
+    (dict(protocol="sudden", push_force=()), "--push-force: give at least one"),
+    (dict(protocol="sudden", push_force=(50.0, 0.0)), "--push-force: must be positive, finite"),
+    (dict(protocol="sudden", push_force=(float("nan"),)), "--push-force: must be positive"),
+    (dict(protocol="sudden", push_force=(50.0, 50.0)), "--push-force: magnitudes must differ"),
+])
+def test_push_force_refusals(files, tmp_path, flags, message):
+    with pytest.raises(evaluate.UserError, match=message):
+        evaluate.validate(evaluate.Args(policy=(files["a"],), out_dir=str(tmp_path / "o"),
+                                        **flags))
+
+
+def test_push_force_refusal_is_one_line_exit_2(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "evaluate.py", "--policy", "x.npz", "--protocol", "sudden",
+         "--push-force", "100", "-5", "--out-dir", str(tmp_path / "out")],
+        cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: --push-force: must be positive, finite magnitudes (N), got -5"]
 
 
 def test_cli_with_video(files, tmp_path):
