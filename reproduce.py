@@ -175,7 +175,7 @@ def plan(args: Args) -> tuple[list, dict]:
             py, "attack_disturber.py", "--policy", policy, "--iterations", str(iterations),
             "--max-force", str(max_force), "--num-envs", str(envs),
             "--rollout-length", str(rollout), "--terrain", b["attack_terrain"],
-            "--seed", str(args.seed), "--run-name", name], attacker))
+            "--seed", str(args.seed), "--run-name", name], attacker, iterations))
         return attacker
 
     if have_attack:

@@ -600,3 +600,24 @@ def test_reproduce_counts_a_policy_at_or_past_its_iterations_as_trained(tmp_path
                                (train.iterations + 1, True)):
         np.savez(policy, __meta__=np.array(json.dumps({"iteration": iteration})))
         assert reproduce.done(train) == trained, iteration
+
+
+def test_reproduce_counts_an_attacker_written_before_its_last_iteration_as_unfinished(
+        tmp_path, monkeypatch):
+    """attack_disturber.py writes attacker.npz at every checkpoint: a stopped attack's file
+    must not pass for a finished one."""
+    import reproduce
+
+    monkeypatch.setattr(reproduce, "REPO", str(tmp_path))
+    (tmp_path / "attack_disturber.py").write_text("")  # plan() adds attacks where it exists
+    steps, _ = reproduce.plan(reproduce.Args(budget="small", terrains=("flat",)))
+    attack = next(s for s in steps if s.name == "attack aliengo ours")
+    assert attack.iterations == reproduce.BUDGETS["small"]["attack"][2]
+    attacker = tmp_path / attack.output
+    attacker.parent.mkdir(parents=True)
+    np.savez(attacker, __meta__=np.array(json.dumps({"iteration": attack.iterations - 1})))
+    assert not reproduce.done(attack)
+    (attacker.parent / "checkpoint.npz").write_bytes(b"")
+    assert reproduce.resumable(attack) is not None
+    np.savez(attacker, __meta__=np.array(json.dumps({"iteration": attack.iterations})))
+    assert reproduce.done(attack)
