@@ -195,6 +195,54 @@ def check_command(command, config, option: str) -> None:
                             f"range [{low:g}, {high:g}] {unit}")
 
 
+def check_training_flags(args, disturbers: Iterable[str]) -> None:
+    """What both training scripts check first: every float finite, the seed, the multi-host
+    flags and the disturber's name."""
+    check_finite(args)
+    check_seed(args.seed)
+    check_processes(args)
+    check_choice(args.disturber, disturbers, "disturber", "disturber")
+
+
+def check_hinf_flags(args) -> None:
+    """A disturber needs a force bound above 0; lambda starts inside [0, lambda_max]."""
+    if args.disturber != "none" and args.max_force == 0:
+        raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; "
+                        "use --disturber none")
+    if not args.lambda_max >= args.lambda_init:
+        raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
+                        f"got {args.lambda_max}")
+
+
+def check_schedule_flags(args, action_std: bool = False) -> None:
+    """The counts of a training run, and the schedules fixed when it starts (so that --resume
+    with more --iterations keeps them): the force curriculum's horizon and, with action_std,
+    the action std cap's (first, last) iterations."""
+    if args.force_curriculum_iterations is None:
+        args.force_curriculum_iterations = args.iterations
+    check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
+                        "num_minibatches", "log_every", "save_every",
+                        "force_curriculum_iterations"), 1)
+    if action_std and args.final_action_std is not None:
+        if args.action_std_schedule is None:
+            args.action_std_schedule = (args.iterations // 2, args.iterations * 7 // 10)
+        first, last = args.action_std_schedule
+        if not 0 <= first <= last:
+            raise UserError(f"--action-std-schedule: needs 0 <= first <= last, got {first} {last}")
+    elif action_std and args.action_std_schedule is not None:
+        raise UserError("--action-std-schedule: sets when the bound of --final-action-std "
+                        "falls; give --final-action-std too")
+    if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
+        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
+                        f"--rollout-length {args.rollout_length}")
+
+
+def check_training_names(args) -> None:
+    """check_names with a training run's default name, {exp_name}__{variant}__{seed}__{time}."""
+    variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
+    check_names(args, lambda: f"{args.exp_name}__{variant}__{args.seed}__{int(time.time())}")
+
+
 def check_variant(args, variants: dict, fields: tuple, given: Iterable[str] = ()) -> None:
     """--variant sets fields (variants[name], in order); a field given another value is a
     contradiction, refused rather than silently overridden. given: the fields the command line
@@ -521,15 +569,34 @@ def read_npz(path: str, what: str = "--resume", names: Optional[Iterable[str]] =
         raise UserError(f"{what}: {path} is not a checkpoint written by this script") from None
 
 
+def write_policy(path: str, networks: dict, obs_stats, meta: dict):
+    """A policy file: every leaf of each network ({name: its numpy parameters}) as name + its
+    path, the actor observation's normaliser as obs_mean and obs_var, meta as "__meta__"."""
+    arrays = {f"{name}{key}": value for name, params in networks.items()
+              for key, value in flatten_with_names(params).items()}
+    arrays.update(obs_mean=np.asarray(obs_stats.mean), obs_var=np.asarray(obs_stats.var))
+    write_npz(path, arrays, meta)
+
+
 ARGS_MAX_BYTES = 1 << 20  # the JSON of a run's arguments, a few kB
 
 
 def save_checkpoint(path: str, state, args):
     """Everything needed to resume (every leaf of the run's state, by name), with the run's
     arguments as a JSON string in "__args__"."""
-    arrays = flatten_with_names(to_host(state))
+    arrays = {checkpoint_key(name): value
+              for name, value in flatten_with_names(to_host(state)).items()}
     arrays["__args__"] = np.array(json.dumps(dataclasses.asdict(args)))
     write_npz(path, arrays)
+
+
+# A state field's name -> its name in checkpoint files, which keep the names they were written
+# with when a field is renamed (TrainState.lagrange_lambda was "lam").
+CHECKPOINT_KEYS = {".lagrange_lambda": ".lam"}
+
+
+def checkpoint_key(name: str) -> str:
+    return CHECKPOINT_KEYS.get(name, name)
 
 
 def load_checkpoint(path: str, template):
@@ -538,7 +605,7 @@ def load_checkpoint(path: str, template):
     import jax
 
     paths, treedef = jax.tree_util.tree_flatten_with_path(template)
-    names = [jax.tree_util.keystr(key_path) for key_path, _ in paths]
+    names = [checkpoint_key(jax.tree_util.keystr(key_path)) for key_path, _ in paths]
     stored = read_npz(path, names=names, max_bytes={
         name: 8 * math.prod(np.shape(leaf)) for name, (_, leaf) in zip(names, paths)})
     leaves = []
@@ -934,6 +1001,27 @@ def cpu_note(seconds_per_iteration: float, iterations_left: int, cpu_command: Op
             f"machine; a CPU-sized run: {cpu_command}")
 
 
+def start_training(args, args_type, changeable: Iterable[str], validate: Callable,
+                   rollout_floats: int):
+    """A training script's start, before its env is built: the compile cache, the resumed
+    checkpoint's flags, validate(args), the multi-host join, the device mesh and the memory
+    check. Returns (args, mesh, report: print on the main process, silent elsewhere)."""
+    use_compile_cache()
+    if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
+        args = resumed_args(args, args_type, changeable)
+    args = validate(args)
+    connect_processes(args.coordinator_address, args.num_processes, args.process_id)
+    mesh = make_mesh(args.num_devices, args.num_envs, args.impl)
+    check_memory(mesh.devices.flat, args.num_envs, args.rollout_length, rollout_floats)
+    report = print if is_main_process() else (lambda *_, **__: None)
+    return args, mesh, report
+
+
+def show(value, spec: str) -> str:
+    """value in format spec, or "-" in the same width where nothing was measured (None)."""
+    return format(value, spec) if value is not None else "-".center(len(format(0.0, spec)))
+
+
 def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: int,
                save: Callable, log: Callable, save_every: int, checkpoint_path: str,
                report: Callable = print, cpu_command: Optional[str] = None):
@@ -1002,3 +1090,83 @@ def train_loop(step: Callable, state, *, iterations: int, steps_per_iteration: i
                f"checkpoint saved to {checkpoint_path}; continue with: "
                f"{resume_command(checkpoint_path)}", flush=True)
     return state, metrics, stopped
+
+
+class MetricsLog:
+    """Every iteration's metrics to runs/{run_name}/metrics.jsonl and, with --track, to wandb,
+    under the same keys; every log_every iterations (and at the last) the script's progress
+    line, line(iteration, metrics). write False (not the main process): nothing is written."""
+
+    def __init__(self, args, run_dir: str, write: bool = True, start_iteration: int = 0):
+        self.args = args  # the log is cut back to start_iteration: each iteration is one line
+        self.compiled = start_iteration + 1  # its time is mostly the compile's: no throughput
+        self.file = open_log(run_dir, start_iteration) if write else open(os.devnull, "a")
+        self.write = write
+        self.wandb = None
+        if args.track and write:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
+                                    name=args.run_name, config=dataclasses.asdict(args),
+                                    dir=run_dir, resume="allow")
+
+    def line(self, iteration: int, metrics: dict) -> str:
+        raise NotImplementedError
+
+    def log(self, iteration: int, metrics: dict):
+        self.file.write(json.dumps({"iteration": iteration, **metrics}) + "\n")
+        self.file.flush()
+        if self.wandb is not None:
+            self.wandb.log(metrics, step=iteration)
+        if self.write and (iteration % self.args.log_every == 0
+                           or iteration == self.args.iterations):
+            print(self.line(iteration, metrics), flush=True)
+
+    def close(self):
+        self.file.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def run_training(args, mesh, report: Callable, *, init: Callable, make_step: Callable,
+                 save_policy: Callable, logger: type, cpu_command: Optional[str]) -> dict:
+    """A training script's run once its env is built: the run's folder; init() -> (state,
+    sharding), or the checkpoint's state with --resume; make_step(sharding), the jitted step;
+    train_loop, saving checkpoint.npz and save_policy(policy path, state) and logging with
+    logger(args, run_dir, write, start_iteration), a MetricsLog. Returns the last metrics."""
+    import jax
+
+    with run_folder(args, args.resume, args.start_over, report) as run_dir:
+        state, sharding = init()
+        if args.resume:
+            state = to_devices(load_checkpoint(args.resume, state), sharding)
+            report(f"resumed from {args.resume} at iteration {int(state.iteration)} of "
+                   f"{args.iterations}", flush=True)
+        step = make_step(sharding)
+        checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
+        policy_path = os.path.join(run_dir, "policy.npz")
+
+        def save(state):
+            save_checkpoint(checkpoint_path, state, args)
+            save_policy(policy_path, state)
+
+        report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
+               f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
+               f"processes={jax.process_count()} -> {run_dir}", flush=True)
+        report(f"compiling the train step and running iteration {int(state.iteration) + 1}: on "
+               "a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C or "
+               "SIGTERM stops at once until it is done", flush=True)
+        log = logger(args, run_dir, is_main_process(), int(state.iteration))
+        try:
+            state, metrics, stopped = train_loop(
+                step, state, iterations=args.iterations,
+                steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=log.log,
+                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report,
+                cpu_command=cpu_command)
+        finally:
+            log.close()
+        if not stopped:
+            report(f"done: {int(state.iteration)} iterations; checkpoint {checkpoint_path}, "
+                   f"policy {policy_path}; " + next_steps(
+                       checkpoint_path, args.iterations, "--policy", policy_path), flush=True)
+    return metrics

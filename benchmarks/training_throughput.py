@@ -260,8 +260,8 @@ def measure_breakdown(num_envs: int, rollout_length: int, iterations: int, terra
     args, batched_env, networks, optimisers, ts, _ = build_ours(num_envs, rollout_length, terrain,
                                                                 impl=impl)
     rollout = jax.jit(lambda ts: hp.rollout(args, batched_env, networks, ts)[:2])
-    update = jax.jit(lambda ts, tr: hp.update(args, networks, optimisers, ts,
-                                              hp.training_batch(args, tr, ts.eta)[0])[0])
+    update = jax.jit(lambda ts, tr: hp.ppo_update(args, networks, optimisers, ts,
+                                                  hp.training_batch(args, tr, ts.eta)[0])[0])
     ts, transitions = jax.block_until_ready(rollout(ts))
     jax.block_until_ready(update(ts, transitions))
     return {"rollout_s": median_seconds(lambda: rollout(ts), iterations),

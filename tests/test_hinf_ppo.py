@@ -22,7 +22,8 @@ import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 import run_utils
 from tests.golden import read_log
-from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main, gae_reference
+from tests.helpers import (assert_resume_matches_an_uninterrupted_run, field, fresh_main,
+                           gae_reference, name_in)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -172,10 +173,10 @@ def test_hinf_term_and_its_clipped_surrogate_by_hand():
     # 2 x 0.5 - 0.3 + 1.0 - 0.8 = 0.9;  2 x 0.1 - 1.0 + 2.0 - 0.0 = 1.2
     np.testing.assert_allclose(np.asarray(h), [0.9, 1.2], rtol=1e-6)
     # ratios 1.5 and 0.5 clip to 1.2 and 0.8: mean(min(1.35, 1.08), min(0.6, 0.96)) = 0.84
-    l_hinf = hp.hinf_loss(jnp.array([1.5, 0.5]), h, 0.2)
+    l_hinf = hp.hinf_surrogate(jnp.array([1.5, 0.5]), h, 0.2)
     assert float(l_hinf) == pytest.approx(0.84, rel=1e-6)
     # at ratio 1 the surrogate is the plain mean of h_t (what the dual step uses)
-    assert float(hp.hinf_loss(jnp.ones(2), h, 0.2)) == pytest.approx(1.05, rel=1e-6)
+    assert float(hp.hinf_surrogate(jnp.ones(2), h, 0.2)) == pytest.approx(1.05, rel=1e-6)
 
 
 def cost_transitions(script=hp, T=6, N=3, seed=0):
@@ -229,11 +230,12 @@ def test_actor_sees_the_gae_term_while_lambda_keeps_the_per_step_h(script):
         script.Args(disturber="curriculum", hinf_gae_lambda=0.0), tr, 2.0)
     batch_g, h_g, _ = script.training_batch(
         script.Args(disturber="curriculum", hinf_gae_lambda=0.95), tr, 2.0)
+    standardise = getattr(script, name_in(script, "standardise"))
     np.testing.assert_allclose(h_g, h_0)  # the dual step's raw h_t is unchanged
-    np.testing.assert_allclose(batch_0["h"], script.normalise(h_0), rtol=1e-5, atol=1e-5)
-    expected = script.normalise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
-    np.testing.assert_allclose(batch_g["h"], expected, rtol=1e-5, atol=1e-5)
-    assert not np.allclose(batch_g["h"], batch_0["h"], atol=0.1)
+    np.testing.assert_allclose(field(batch_0, "h"), standardise(h_0), rtol=1e-5, atol=1e-5)
+    expected = standardise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
+    np.testing.assert_allclose(field(batch_g, "h"), expected, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(field(batch_g, "h"), field(batch_0, "h"), atol=0.1)
 
 
 def test_the_aliengo_actor_sees_the_gae_term_by_default():
@@ -245,7 +247,7 @@ def test_the_aliengo_actor_sees_the_gae_term_by_default():
                      action=zeros, log_prob=zeros, action_mean=zeros)
     batch, h, _ = hp.training_batch(hp.Args(disturber="curriculum"), tr, 2.0)
     gae_term = hp.hinf_term_gae(2.0, tr, hp.Args(hinf_gae_lambda=0.95))
-    np.testing.assert_allclose(batch["h"], hp.normalise(gae_term), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(batch.h, hp.standardise(gae_term), rtol=1e-5, atol=1e-5)
     batch_biped, h_biped, _ = hp_biped.training_batch(
         hp_biped.Args(disturber="curriculum"), tr._replace(
             obs=zeros, privileged_obs=zeros), 2.0)
@@ -288,13 +290,12 @@ def tiny_loss_inputs(hinf):
               "critic": networks.critic.init(k[1], jnp.zeros((1, 5))),
               "cost_critic": networks.cost_critic.init(k[2], jnp.zeros((1, 5)))}
     B = 16
-    batch = {
-        "obs": jax.random.normal(k[3], (B, 6)), "privileged_obs": jax.random.normal(k[4], (B, 5)),
-        "action": jax.random.normal(k[5], (B, 2)), "log_prob": -2.0 * jnp.ones(B),
-        "action_mean": jnp.zeros((B, 2)), "action_log_std": jnp.zeros((B, 2)),
-        "value": jnp.zeros(B), "return": jnp.ones(B), "advantage": jax.random.normal(k[6], (B,)),
-        "cost_value": jnp.zeros(B), "cost_return": jnp.ones(B), "h": jax.random.normal(k[7], (B,)),
-    }
+    batch = hp.Batch(
+        obs=jax.random.normal(k[3], (B, 6)), privileged_obs=jax.random.normal(k[4], (B, 5)),
+        action=jax.random.normal(k[5], (B, 2)), log_prob=-2.0 * jnp.ones(B),
+        action_mean=jnp.zeros((B, 2)), action_log_std=jnp.zeros((B, 2)),
+        value=jnp.zeros(B), returns=jnp.ones(B), advantage=jax.random.normal(k[6], (B,)),
+        cost_value=jnp.zeros(B), cost_returns=jnp.ones(B), h=jax.random.normal(k[7], (B,)))
     stats = (hp.RunningStats.create(env_sizes["state"]),
              hp.RunningStats.create(env_sizes["privileged_state"]))
     return params, batch, networks, stats, args

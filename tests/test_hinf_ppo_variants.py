@@ -17,7 +17,7 @@ import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 from tests import golden
-from tests.helpers import fresh_main
+from tests.helpers import field, fresh_main, make_batch
 from tests.test_adversarial_game import toy_training
 from tests.test_attack_disturber import SCALE, fake_update_inputs, one_step_transitions
 from tests.test_hinf_ppo import (VARIANT_FLAGS, check_variant_run, tiny,  # noqa: F401
@@ -92,8 +92,8 @@ def disturber_of(script, hidden=(8,)):
         return script.disturber_loss(params, batch, disturber, stats, args)
 
     def log_prob(params, batch):
-        mean, log_std = disturber.apply(params, stats.normalise(batch["privileged_obs"]))
-        return script.gaussian_log_prob(batch["disturber_sample"], mean, log_std)
+        mean, log_std = disturber.apply(params, stats.normalise(field(batch, "privileged_obs")))
+        return script.gaussian_log_prob(field(batch, "disturber_sample"), mean, log_std)
 
     return params, args, loss, log_prob
 
@@ -102,12 +102,12 @@ def disturber_batch(script, params, log_prob, advantage, ratio):
     """A batch of len(advantage) pushes whose ratio d(sample|s) / d_old(sample|s) is `ratio`."""
     k_obs, k_sample = jax.random.split(jax.random.PRNGKey(1))
     B = len(advantage)
-    batch = {"privileged_obs": jax.random.normal(k_obs, (B, 3)),
-             "disturber_sample": 0.3 * jax.random.normal(k_sample, (B, 3)),
-             "disturber_advantage": jnp.asarray(advantage, jnp.float32)}
-    batch["disturber_log_prob"] = log_prob(params, {**batch, "disturber_log_prob": None}) - (
+    fields = dict(privileged_obs=jax.random.normal(k_obs, (B, 3)),
+                  disturber_sample=0.3 * jax.random.normal(k_sample, (B, 3)),
+                  disturber_advantage=jnp.asarray(advantage, jnp.float32))
+    fields["disturber_log_prob"] = log_prob(params, make_batch(script, **fields)) - (
         jnp.log(jnp.asarray(ratio, jnp.float32)))
-    return batch
+    return make_batch(script, **fields)
 
 
 @ALL_SCRIPTS
@@ -124,8 +124,8 @@ def test_the_disturbers_ratio_is_clipped(script):
     assert float(value) == pytest.approx(0.6, rel=1e-5)
 
     def unclipped_part(params):  # -(1/4) sum over the last two of r A
-        ratio = jnp.exp(log_prob(params, batch) - batch["disturber_log_prob"])
-        return -jnp.sum((ratio * batch["disturber_advantage"])[2:]) / 4
+        ratio = jnp.exp(log_prob(params, batch) - field(batch, "disturber_log_prob"))
+        return -jnp.sum((ratio * field(batch, "disturber_advantage"))[2:]) / 4
 
     for got, want in zip(jax.tree.leaves(jax.grad(lambda p: loss(p, batch)[0])(params)),
                          jax.tree.leaves(jax.grad(unclipped_part)(params))):

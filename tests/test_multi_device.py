@@ -79,7 +79,8 @@ for i in range(2):
 out["replicas_identical"] = all(
     all(np.array_equal(np.asarray(leaf.addressable_shards[0].data), np.asarray(s.data))
         for s in leaf.addressable_shards)
-    for leaf in jax.tree.leaves((ts2.params, ts2.opt_state, ts2.obs_stats, ts2.eta, ts2.lam)))
+    for leaf in jax.tree.leaves((ts2.params, ts2.opt_state, ts2.obs_stats, ts2.eta,
+                                    ts2.lagrange_lambda)))
 out["max_param_difference"] = max(
     float(np.max(np.abs(a - b)))
     for a, b in zip(jax.tree.leaves(one_params), jax.tree.leaves(jax.device_get(ts2.params))))

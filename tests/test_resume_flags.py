@@ -48,3 +48,32 @@ def test_resume_alone_keeps_the_checkpoints_flags_and_a_given_flag_replaces_them
     to_default = parsed_for_resume(module, ["--resume", checkpoint, "--iterations",
                                             str(defaults.iterations)])
     assert to_default.iterations == defaults.iterations != 7
+
+
+def test_a_checkpoint_keeps_the_name_lam_for_lambda(tmp_path):
+    """TrainState.lam became lagrange_lambda (issue 33); checkpoint files keep ".lam"
+    (run_utils.CHECKPOINT_KEYS), so a file written before the rename resumes, and one written
+    after it is the same format."""
+    import jax.numpy as jnp
+
+    import hinf_ppo_aliengo as hp
+
+    stats = hp.RunningStats.create(2)
+    state = hp.TrainState(
+        params={"actor": {"w": jnp.ones(2)}}, opt_state=(), disturber_params={},
+        disturber_opt_state=(), obs_stats=stats, privileged_stats=stats, eta=jnp.float32(1.5),
+        lagrange_lambda=jnp.float32(2.5), learning_rate=jnp.float32(1e-3), env_state={},
+        episode_return=jnp.zeros(2), episode_length=jnp.zeros(2), iteration=jnp.int32(3),
+        rng=jnp.zeros(2, jnp.uint32))
+    new = str(tmp_path / "new.npz")
+    run_utils.save_checkpoint(new, state, hp.Args())
+    with np.load(new, allow_pickle=False) as data:
+        names = set(data.files)
+        assert ".lam" in names and ".lagrange_lambda" not in names
+        arrays = {name: data[name] for name in names}
+    old = str(tmp_path / "old.npz")  # as written before the rename: the same names
+    np.savez(old, **arrays)
+    template = state.replace(lagrange_lambda=jnp.float32(0.0), eta=jnp.float32(0.0))
+    for path in (new, old):
+        loaded = run_utils.load_checkpoint(path, template)
+        assert float(loaded.lagrange_lambda) == 2.5 and float(loaded.eta) == 1.5

@@ -22,7 +22,7 @@ import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 import run_utils
-from tests.helpers import DelayedPushEnv, gae_reference
+from tests.helpers import DelayedPushEnv, field, gae_reference, name_in, replaced, transition
 from tests.test_adversarial_game import plain_actor, toy_attack, toy_training
 from tests.test_hinf_ppo import walk_make_training
 
@@ -42,7 +42,7 @@ def walk_state(script, **overrides):
 
 def synthetic_transitions(script, T=4, N=8, seed=0):
     """A rollout of WalkEnv's sizes (obs 2, privileged obs 3, action 2) with random entries,
-    a fall's absorbing V_cost and two episode ends."""
+    a fall's absorbing V_cost, two episode ends and pi_old's log std at the initial std 0.5."""
     rng = np.random.default_rng(seed)
 
     def normal(*shape):
@@ -57,8 +57,9 @@ def synthetic_transitions(script, T=4, N=8, seed=0):
         action_mean=0.1 * normal(2), value=normal(), cost_value=rng.uniform(0.0, 150.0, (T, N)),
         next_value=normal(), next_cost_value=next_cost_value, reward=normal(),
         cost=rng.uniform(0.0, 1.5, (T, N)), done=done, force_norm=rng.uniform(0.0, 1.0, (T, N)),
-        disturber_sample=0.2 * normal(3), disturber_log_prob=normal())
-    return script.Transition(**{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()})
+        disturber_sample=0.2 * normal(3), disturber_log_prob=normal(),
+        action_log_std=np.full((T, N, 2), np.log(0.5)))
+    return transition(script, **{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()})
 
 
 def largest_step(before, after):
@@ -78,9 +79,10 @@ def test_the_actors_update_does_not_depend_on_the_critics_gradient_size(script):
     then shrinks the actor's gradient below eps and its step with it."""
     args, _, networks, optimisers, ts = walk_state(script, variant="ours")
     batch, _, _ = script.training_batch(args, synthetic_transitions(script), ts.eta)
-    loud = dict(batch, **{"return": batch["return"] + 1e8,
-                          "cost_return": batch["cost_return"] + 1e10})
-    run = jax.jit(lambda batch: script.update(args, networks, optimisers, ts, batch))
+    loud = replaced(batch, returns=field(batch, "returns") + 1e8,
+                    cost_returns=field(batch, "cost_returns") + 1e10)
+    update = getattr(script, name_in(script, "ppo_update"))
+    run = jax.jit(lambda batch: update(args, networks, optimisers, ts, batch))
     (quiet_ts, quiet), (loud_ts, louder) = run(batch), run(loud)
     for name in ("critic", "cost_critic"):
         assert float(louder[f"grad_norm_{name}"]) > 1e6 * float(quiet[f"grad_norm_{name}"])
@@ -106,7 +108,8 @@ def test_v_cost_steps_at_its_own_fixed_rate_when_given_one(script, cost_rate):
         script, variant="ours", learning_rate=1e-5, desired_kl=0.0, update_epochs=1,
         num_minibatches=1, cost_critic_learning_rate=cost_rate)
     batch, _, _ = script.training_batch(args, synthetic_transitions(script), ts.eta)
-    new_ts, _ = jax.jit(lambda ts: script.update(args, networks, optimisers, ts, batch))(ts)
+    update = getattr(script, name_in(script, "ppo_update"))
+    new_ts, _ = jax.jit(lambda ts: update(args, networks, optimisers, ts, batch))(ts)
     for name in ("actor", "critic"):
         assert largest_step(ts.params[name], new_ts.params[name]) == pytest.approx(1e-5, rel=0.02)
     assert largest_step(ts.params["cost_critic"], new_ts.params["cost_critic"]) == pytest.approx(
@@ -129,20 +132,21 @@ def test_the_update_normalises_with_the_statistics_the_rollout_used(script, monk
     args, batched, networks, optimisers, ts = (toy.args, toy.batched, toy.networks,
                                                toy.optimisers, toy.ts)
     seen = {}
-    real_update = script.update
+    name = name_in(script, "ppo_update")
+    real_update = getattr(script, name)
 
     def recording_update(args, networks, optimisers, train_state, batch):
         seen.update(stats=(train_state.obs_stats, train_state.privileged_stats), batch=batch)
         return real_update(args, networks, optimisers, train_state, batch)
 
-    monkeypatch.setattr(script, "update", recording_update)
+    monkeypatch.setattr(script, name, recording_update)
 
     def train_step(ts):  # with what the update saw, traced in the same jit
         new_ts, metrics = script.train_step(args, batched, networks, optimisers, ts)
         return new_ts, metrics, seen["stats"], seen["batch"]
 
     new_ts, metrics, seen["stats"], seen["batch"] = jax.jit(train_step)(ts)
-    obs, privileged_obs = seen["batch"]["obs"], seen["batch"]["privileged_obs"]
+    obs, privileged_obs = field(seen["batch"], "obs"), field(seen["batch"], "privileged_obs")
     for seen_stats, rollout_stats, new_stats, x in (
             (seen["stats"][0], ts.obs_stats, new_ts.obs_stats, obs),
             (seen["stats"][1], ts.privileged_stats, new_ts.privileged_stats, privileged_obs)):
@@ -156,7 +160,7 @@ def test_the_update_normalises_with_the_statistics_the_rollout_used(script, monk
     assert float(metrics["losses/clip_fraction"]) == 0.0
     batch = seen["batch"]
     assert float(metrics["losses/value_loss"]) == pytest.approx(
-        float(jnp.mean(jnp.square(batch["value"] - batch["return"]))), rel=1e-4)
+        float(jnp.mean(jnp.square(field(batch, "value") - field(batch, "returns")))), rel=1e-4)
 
 
 # ------------------------------------------------------------------------------- diagnostics

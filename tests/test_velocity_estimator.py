@@ -41,11 +41,11 @@ def batch_of(seed=1):
     privileged = jax.random.normal(k[1], (B, PRIVILEGED))
     privileged = privileged.at[:, LIN_VEL].set(obs[:, :3] * 0.7 - obs[:, 3:6] * 0.2)
     zeros = jnp.zeros(B)
-    return {"obs": obs, "privileged_obs": privileged,
-            "action": jax.random.normal(k[2], (B, ACTIONS)), "log_prob": zeros,
-            "advantage": jax.random.normal(k[3], (B,)), "value": zeros, "return": zeros,
-            "cost_value": zeros, "cost_return": zeros, "h": zeros,
-            "action_mean": jnp.zeros((B, ACTIONS)), "action_log_std": jnp.zeros((B, ACTIONS))}
+    return hp.Batch(obs=obs, privileged_obs=privileged,
+                    action=jax.random.normal(k[2], (B, ACTIONS)), log_prob=zeros,
+                    advantage=jax.random.normal(k[3], (B,)), value=zeros, returns=zeros,
+                    cost_value=zeros, cost_returns=zeros, h=zeros,
+                    action_mean=jnp.zeros((B, ACTIONS)), action_log_std=jnp.zeros((B, ACTIONS)))
 
 
 STATS = (hp.RunningStats.create(OBS), hp.RunningStats.create(PRIVILEGED))
@@ -61,8 +61,8 @@ def test_the_loss_adds_the_estimators_squared_error():
     loss, metrics = hp.actor_critic_loss(params, batch, networks, STATS, 0.0, args)
     without, _ = hp.actor_critic_loss(params, batch, networks, STATS, 0.0,
                                       hp.validate(hp.Args(**{**vars(args), "estimator_coef": 0.0})))
-    estimate = networks.estimator.apply(params["estimator"], STATS[0].normalise(batch["obs"]))
-    reference = jnp.mean(jnp.sum((estimate - batch["privileged_obs"][:, LIN_VEL]) ** 2, -1))
+    estimate = networks.estimator.apply(params["estimator"], STATS[0].normalise(batch.obs))
+    reference = jnp.mean(jnp.sum((estimate - batch.privileged_obs[:, LIN_VEL]) ** 2, -1))
     np.testing.assert_allclose(metrics["estimator_loss"], reference, rtol=1e-5)
     np.testing.assert_allclose(loss - without, reference, rtol=1e-4)
 
@@ -76,7 +76,7 @@ def test_the_estimator_learns_from_its_regression_only():
         params)
     assert all(float(jnp.max(jnp.abs(g))) == 0.0 for g in jax.tree.leaves(grads["estimator"]))
     assert float(optax.global_norm(grads["actor"])) > 0
-    obs_norm = STATS[0].normalise(batch["obs"])
+    obs_norm = STATS[0].normalise(batch.obs)
     actor_obs, estimate = hp.actor_input(networks, params, obs_norm)
     assert actor_obs.shape == (B, OBS + 3)
     np.testing.assert_array_equal(actor_obs[:, OBS:], estimate)
@@ -210,12 +210,13 @@ def test_the_estimator_steps_at_its_own_learning_rate():
     train_state = hp.TrainState(
         params=params, opt_state=optimiser.init(params), disturber_params={},
         disturber_opt_state=(), obs_stats=STATS[0], privileged_stats=STATS[1],
-        eta=jnp.float32(1.0), lam=jnp.float32(0.0), learning_rate=jnp.float32(1e-4),
+        eta=jnp.float32(1.0), lagrange_lambda=jnp.float32(0.0), learning_rate=jnp.float32(1e-4),
         env_state=None, episode_return=None, episode_length=None, iteration=jnp.int32(0),
         rng=jax.random.PRNGKey(0))
     batch = jax.tree.map(lambda x: x.reshape((T, N) + x.shape[1:]), batch_of())
-    batch.pop("action_log_std")  # update() adds pi_old's
-    new_state, _ = hp.update(args, networks, (optimiser, optimiser), train_state, batch)
+    batch = batch._replace(action_log_std=jnp.broadcast_to(  # pi_old's
+        params["actor"]["params"]["log_std"], batch.action.shape))
+    new_state, _ = hp.ppo_update(args, networks, (optimiser, optimiser), train_state, batch)
 
     def largest_step(name):
         return max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(

@@ -75,8 +75,8 @@ def main(cli: Args) -> dict:
                      | {"pushes": np.concatenate([push, previous], -1).reshape(-1, 6)})
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}  # (rollouts T N, ...)
     fall, h, adv = d["fell"] > 0, d["h"], d["advantage"]
-    h_norm = H.normalise(h)  # what the actor's surrogate sees (training_batch)
-    adv_norm = H.normalise(adv)
+    h_norm = H.standardise(h)  # what the actor's surrogate sees (training_batch)
+    adv_norm = H.standardise(adv)
     some = bool(fall.any())
     # How much of the cost's temporal difference the disturber's two pushes explain linearly:
     # V_cost(s_t+1) sees d_t, which is drawn independently of the actor's action a_t
@@ -86,7 +86,8 @@ def main(cli: Args) -> dict:
     explained = 1.0 - np.var(d["cost_td"][fit] - features @ coef) / np.var(d["cost_td"][fit])
     result = {
         "checkpoint": cli.checkpoint, "iteration": int(state.iteration), "eta": float(state.eta),
-        "lambda": float(state.lam), "transitions": int(h.size), "falls": int(fall.sum()),
+        "lambda": float(state.lagrange_lambda), "transitions": int(h.size),
+        "falls": int(fall.sum()),
         "h_mean": float(h.mean()), "h_std": float(h.std()),
         "h_mean_at_falls": float(h[fall].mean()) if some else None,
         "share_of_h_variance_from_fall_steps": float(
@@ -103,7 +104,7 @@ def main(cli: Args) -> dict:
         "gae_term": {"hinf_gae_lambda": cli.compare_gae_lambda,
                      "mean": float(d["h_gae"].mean()), "std": float(d["h_gae"].std()),
                      "normalised_mean_at_falls":
-                         float(H.normalise(d["h_gae"])[fall].mean()) if some else None,
+                         float(H.standardise(d["h_gae"])[fall].mean()) if some else None,
                      "correlation_with_advantage": float(np.corrcoef(d["h_gae"], adv)[0, 1]),
                      "correlation_with_h": float(np.corrcoef(d["h_gae"], h)[0, 1])},
     }
