@@ -11,6 +11,10 @@ runs (500 iterations) enter with their first --iterations: the action-std bound 
 at iteration 250 and a learned disturber's run does not depend on --iterations before that, so
 their first 200 iterations are those of a 200-iteration run with --action-std-schedule 250 350
 (checked: the rollout metrics of iteration 1 are equal, docs/hinf_diagnostics/README.md).
+
+Three logs were never committed (gae095_s2, costlr1e-3_s1, costlr1e-3_s2: the repo's .gitignore
+pattern `runs/` caught their old folder); --keep FILE takes a missing run's numbers from an
+earlier table.json instead, and the markdown marks those seeds with *.
 """
 
 from __future__ import annotations
@@ -33,9 +37,11 @@ CANDIDATES = {
     "ours (paper's h_t)": {1: f"{CPU}/policies/aliengo_ours",
                            2: f"{CPU}/policies/aliengo_ours_seed2"},
     "ours, GAE form (--hinf-gae-lambda 0.95)": {1: f"{CPU}/hinf_gae",
-                                                2: f"{HERE}/runs/gae095_s2"},
+                                                2: f"{HERE}/logs/gae095_s2"},
     "ours, V_cost at a fixed 1e-3 (--cost-critic-learning-rate 1e-3)": {
-        1: f"{HERE}/runs/costlr1e-3_s1", 2: f"{HERE}/runs/costlr1e-3_s2"},
+        1: f"{HERE}/logs/costlr1e-3_s1", 2: f"{HERE}/logs/costlr1e-3_s2"},
+    "ours, GAE form and V_cost at a fixed 1e-3": {
+        1: f"{HERE}/logs/gae095_costlr1e-3_s1", 2: f"{HERE}/logs/gae095_costlr1e-3_s2"},
     "ours-no-hinf": {1: f"{CPU}/policies/aliengo_ours-no-hinf"},
     "baseline": {1: f"{CPU}/policies/aliengo_baseline",
                  2: f"{CPU}/policies/aliengo_baseline_seed2"},
@@ -80,25 +86,29 @@ def block_statistics(log: list[dict], start: int, stop: int) -> dict:
     }
 
 
-def table(iterations: int, block: int) -> dict:
-    result = {}
+def table(iterations: int, block: int, kept: dict) -> tuple[dict, set]:
+    """The statistics of every run with a log, and of the runs without one that kept (an
+    earlier table.json's candidates) holds; returns them and the (candidate, seed) kept."""
+    result, from_kept = {}, set()
     for candidate, runs in CANDIDATES.items():
         seeds = {}
         for seed, folder in runs.items():
             log = read_log(folder)
-            if log is None or log[-1]["iteration"] < iterations:
-                continue  # not (yet) run this far
-            seeds[seed] = {f"{a + 1}-{a + block}": block_statistics(log, a, a + block)
-                           for a in range(0, iterations, block)}
+            if log is not None and log[-1]["iteration"] >= iterations:
+                seeds[seed] = {f"{a + 1}-{a + block}": block_statistics(log, a, a + block)
+                               for a in range(0, iterations, block)}
+            elif str(seed) in kept.get(candidate, {}):
+                seeds[seed] = kept[candidate][str(seed)]
+                from_kept.add((candidate, seed))
         result[candidate] = seeds
-    return result
+    return result, from_kept
 
 
 def show(value, spec=".3f") -> str:
     return "-" if value is None else format(value, spec)
 
 
-def markdown(result: dict, iterations: int, block: int) -> str:
+def markdown(result: dict, iterations: int, block: int, from_kept: set) -> str:
     blocks = [f"{a + 1}-{a + block}" for a in range(0, iterations, block)]
     lines = ["Task reward by block: the mean over training seeds, then each seed's.", "",
              "| candidate | seeds | " + " | ".join(blocks) + " |",
@@ -110,8 +120,8 @@ def markdown(result: dict, iterations: int, block: int) -> str:
         for b in blocks:
             per_seed = [seeds[s][b]["task_reward"] for s in sorted(seeds)]
             cells.append(f"{np.mean(per_seed):.3f} ({' / '.join(f'{v:.3f}' for v in per_seed)})")
-        lines.append(f"| {candidate} | {', '.join(map(str, sorted(seeds)))} | "
-                     + " | ".join(cells) + " |")
+        names = [f"{s}*" if (candidate, s) in from_kept else str(s) for s in sorted(seeds)]
+        lines.append(f"| {candidate} | {', '.join(names)} | " + " | ".join(cells) + " |")
     last = blocks[-1]
     keys = [("cost_value_rmse", "V_cost RMS error before the update"),
             ("cost_value_loss_rms", "sqrt(V_cost loss) x 150"),
@@ -137,6 +147,9 @@ def markdown(result: dict, iterations: int, block: int) -> str:
             cells.append(f"{np.mean(whole):.3g} ({np.mean(late):.3g}) ["
                          + " / ".join(f"{v:.3g}" for v in whole) + "]")
         lines.append(f"| {candidate} | " + " | ".join(cells) + " |")
+    if from_kept:
+        lines += ["", "\\* this seed's numbers come from an earlier table.json (its log was not "
+                  "committed; docs/hinf_diagnostics/README.md)."]
     return "\n".join(lines)
 
 
@@ -145,10 +158,16 @@ if __name__ == "__main__":
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--block", type=int, default=50)
     parser.add_argument("--out", help="also write the numbers as JSON here")
+    parser.add_argument("--keep", help="an earlier table.json: the numbers of runs with no log")
     cli = parser.parse_args()
-    numbers = table(cli.iterations, cli.block)
-    print(markdown(numbers, cli.iterations, cli.block))
+    kept = {}
+    if cli.keep:
+        with open(cli.keep) as f:
+            kept = json.load(f)["candidates"]
+    numbers, from_kept = table(cli.iterations, cli.block, kept)
+    print(markdown(numbers, cli.iterations, cli.block, from_kept))
     if cli.out:
         with open(cli.out, "w") as f:
-            json.dump({"iterations": cli.iterations, "block": cli.block, "candidates": numbers},
+            json.dump({"iterations": cli.iterations, "block": cli.block, "candidates": numbers,
+                       "seeds_without_log": sorted(f"{c}: seed {s}" for c, s in from_kept)},
                       f, indent=1)
