@@ -13,27 +13,33 @@ L_Hinf = E[eta ||d|| - C + V_cost(s) - V_cost(s')], and lambda follows dual grad
     python hinf_ppo_a1_biped.py --variant baseline              # uniform 0-50 N forces, no H-inf
     python hinf_ppo_a1_biped.py --num-envs 64 --iterations 50   # a CPU-sized run
 
-Reading order: Args; the env wrapper; the networks; the rollout; advantages; losses; the PPO
-update; `train_step`, which is Algorithm 1 line by line; then setup, logging and `main`. The
-whole iteration is one jitted function; the Python loop only logs and checkpoints. Devices,
-checkpoint files, signals and the CLI's error convention are plumbing, in run_utils.py.
-README.md ("Training the A1 biped", and "Training" for the Aliengo) describes the outputs, the
-metric names, the units of C and ||d||, and how the code maps to the paper's equations.
+Algorithm 1, line by line, is `train_step`; each line's function, in file order:
+
+    roll out pi_old and d_old, store (s, a, d, R, C, s')  rollout, disturbance_force
+    compute advantage estimation (R, C, h_t, d)           training_batch: gae, hinf_term
+    pi <- argmax L_PPO + lambda L_Hinf; fit V, V_cost     ppo_update: actor_critic_loss
+    d <- argmax L_disturber (PPO on C - eta ||d||)        ppo_update: disturber_loss
+    lambda <- lambda - alpha L_Hinf                       dual_update
+    eta <- 0.9 eta + 0.1 sum C / sum ||d_old||            eta_update
+
+Before them: Args and validate, the env wrapper, the networks; after them: logging, setup and
+`main`. The whole iteration is one jitted function; devices, files, signals, flag checks and the
+loop around the step are plumbing, in run_utils.py. docs/design.md explains the choices (with
+their measurements) and maps the paper's equations to the code; docs/reference.md ("Training
+the A1 biped") holds the outputs and metric names, docs/paper-readings.md (14, the biped task)
+the readings of an ambiguous paper.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
-import time
 from typing import NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import linen as nn
 from flax import struct
@@ -42,18 +48,11 @@ import run_utils
 from envs import A1BipedConfig, A1BipedEnv, a1_biped, disturbance, legged
 from envs.a1_biped import R_TASK_MAX, REWARD_SCALES
 from envs.policy import observation_layout
-from run_utils import UserError, check_bounds, flag
+from run_utils import UserError, check_bounds, show
 
-# ---------------------------------------------------------------------------------------------
-# Args
-# ---------------------------------------------------------------------------------------------
-
-# The paper's two biped training settings, as (disturber, hinf_loss). Section 5.4: "Identical to
-# the quadrupedal locomotion task, the baseline bipedal policy is trained with a normal random
-# disturber while our method is trained with the proposed adaptive disturber. Both disturbers
-# have the same sample space ranging from 0N to 50N." The biped comparison has only these two
-# (no ablations); the baseline is, as for the quadruped, without the H-infinity loss, and its
-# random forces are uniform in [0, max force] from the start (no curriculum is mentioned).
+# === Args ====================================================================================
+# The paper's two biped settings (Section 5.4), as (disturber, hinf_loss): the adaptive
+# disturber against "a normal random disturber", both over 0-50 N (docs/paper-readings.md, 14).
 # The quadruped's ablations can still be composed with --disturber and --hinf-loss.
 VARIANTS = {
     "ours": ("learned", True),
@@ -66,146 +65,120 @@ DISTURBERS = ("learned", "curriculum", "uniform", "none")
 @dataclasses.dataclass
 class Args:
     # --- experiment
-    exp_name: str = "hinf_ppo_a1_biped"
-    """name of this experiment (the first part of the run name)"""
-    seed: int = 1
-    """seed of the whole run: networks, environments, disturbances"""
+    exp_name: str = "hinf_ppo_a1_biped"  # name of this experiment (the first part of the run name)
+    seed: int = 1  # seed of the whole run: networks, environments, disturbances
     run_name: Optional[str] = None
-    """folder under runs/ for logs and checkpoints; default {exp_name}__{variant}__{seed}__{time}"""
-    track: bool = False
-    """log to Weights & Biases (needs network and an API key)"""
-    wandb_project_name: str = "hinf-loco"
-    """the wandb project"""
-    wandb_entity: Optional[str] = None
-    """the wandb entity (team or user)"""
-    log_every: int = 1
-    """print one progress line every this many iterations"""
-    save_every: int = 100
-    """write a checkpoint every this many iterations (and always at the end)"""
+    """folder under runs/ for the run's files; default {exp_name}__{variant}__{seed}__{time}"""
+    track: bool = False  # log to Weights & Biases (needs network and an API key)
+    wandb_project_name: str = "hinf-loco"  # the wandb project
+    wandb_entity: Optional[str] = None  # the wandb entity (team or user)
+    log_every: int = 1  # print one progress line every this many iterations
+    save_every: int = 100  # write a checkpoint every this many iterations (and always at the end)
     resume: Optional[str] = None
-    """path of a checkpoint (.npz) to continue from, in its own folder; its run's arguments are
-    used: a flag not given keeps the checkpoint's value, and only --iterations and the logging,
-    saving and device flags may be given another"""
+    """checkpoint (.npz) to continue from, in its own folder, with its run's flags: a flag not
+    given keeps the checkpoint's value; only --iterations and the logging, saving and device
+    flags may be given another"""
     start_over: bool = False
-    """start a new run in runs/{run_name} although an earlier run is there: that run's folder is
-    moved aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
+    """start a new run in runs/{run_name} although an earlier run is there, whose folder is moved
+    aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
 
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
-    num_envs: int = 4096
-    """parallel environments (the paper: 4096)"""
-    episode_length_s: float = 20.0
-    """episode time-out, s"""
+    num_envs: int = 4096  # parallel environments (the paper: 4096)
+    episode_length_s: float = 20.0  # episode time-out, s
     impl: str = "jax"
-    """MJX implementation: jax (default) | warp (MuJoCo Warp, for NVIDIA GPUs; needs pip install
-    -r requirements-warp.txt)"""
+    """MJX implementation: jax | warp (MuJoCo Warp, for NVIDIA GPUs; needs pip install -r
+    requirements-warp.txt)"""
 
     # --- devices (data parallel: the environments split over devices, parameters replicated)
-    num_devices: int = 0
-    """devices to split the environments over; 0 = all (every GPU of every process)"""
+    num_devices: int = 0  # devices to split the environments over; 0 = all, of every process
     coordinator_address: Optional[str] = None
     """multi-host: host:port of process 0, for jax.distributed (or $JAX_COORDINATOR_ADDRESS)"""
     num_processes: Optional[int] = None
-    """multi-host: number of processes (one per host; or $JAX_NUM_PROCESSES)"""
+    """multi-host: number of processes, one per host (or $JAX_NUM_PROCESSES)"""
     process_id: Optional[int] = None
     """multi-host: this process's index, 0 on the coordinator (or $JAX_PROCESS_ID)"""
 
     # --- PPO (the lab's locomotion defaults)
-    rollout_length: int = 100
-    """control steps per environment per iteration (the paper: 100)"""
-    iterations: int = 10000
-    """training iterations, each a rollout plus an update (Section 5.4: "10000 epochs for the sake
-    of stronger demands of this task")"""
-    update_epochs: int = 5
-    """passes over each rollout"""
-    num_minibatches: int = 4
-    """minibatches per pass"""
-    learning_rate: float = 1e-3
-    """initial learning rate of the actor and both critics"""
-    desired_kl: float = 0.01
-    """adaptive learning rate: target KL per minibatch; 0 keeps the learning rate fixed"""
-    gamma: float = 0.99
-    """discount of the reward"""
-    gae_lambda: float = 0.95
-    """GAE lambda (for reward and cost alike)"""
-    clip_coef: float = 0.2
-    """PPO clip range, also used for the value, H-infinity and disturber surrogates"""
-    ent_coef: float = 0.01
-    """entropy bonus of the actor"""
-    vf_coef: float = 1.0
-    """weight of the value losses (V and V_cost)"""
-    max_grad_norm: float = 1.0
-    """gradient-norm clip, applied to each network on its own (actor, V, V_cost, disturber)"""
+    rollout_length: int = 100  # control steps per environment per iteration (the paper: 100)
+    iterations: int = 10000  # training iterations, each a rollout and an update (Section 5.4)
+    update_epochs: int = 5  # passes over each rollout
+    num_minibatches: int = 4  # minibatches per pass
+    learning_rate: float = 1e-3  # initial learning rate of the actor and both critics
+    desired_kl: float = 0.01  # target KL per minibatch of the adaptive learning rate; 0: fixed
+    gamma: float = 0.99  # discount of the reward
+    gae_lambda: float = 0.95  # GAE lambda (for reward and cost alike)
+    clip_coef: float = 0.2  # PPO clip range, also of the value, H-infinity and disturber terms
+    ent_coef: float = 0.01  # entropy bonus of the actor
+    vf_coef: float = 1.0  # weight of the value losses (V and V_cost)
+    max_grad_norm: float = 1.0  # gradient-norm clip, applied to each network on its own
     init_action_std: float = 0.5
-    """initial standard deviation of the actor's Gaussian. Not rsl_rl's 1.0, as in
-    hinf_ppo_aliengo.py (there, at action scale 0.5 and Kp 40, it saturated a motor nearly every
-    step and the torque-limit term zeroed every clipped reward); the A1 env uses the same action
-    scale 0.5, with Kp 20"""
-    actor_hidden: tuple[int, ...] = (512, 256, 128)
-    """hidden layers of the actor (ELU)"""
-    critic_hidden: tuple[int, ...] = (512, 256, 128)
-    """hidden layers of V, V_cost and the disturber (ELU)"""
+    """initial std of the actor's Gaussian, below rsl_rl's 1.0 as in hinf_ppo_aliengo.py
+    (docs/design.md, "Action noise schedule")"""
+    actor_hidden: tuple[int, ...] = (512, 256, 128)  # hidden layers of the actor (ELU)
+    critic_hidden: tuple[int, ...] = (512, 256, 128)  # hidden layers of V, V_cost and d (ELU)
 
     # --- disturber and H-infinity
     variant: Optional[str] = None
-    """shortcut by the paper's names for the biped comparison (Section 5.4): ours (learned
-    disturber, H-infinity loss) | baseline ("a normal random disturber" with the same 0-50 N
-    sample space: uniform, no H-infinity loss); sets --disturber and --hinf-loss"""
+    """the paper's biped settings by name: ours | baseline (sets --disturber and --hinf-loss)"""
     disturber: str = "learned"
-    """learned | uniform (random direction, magnitude uniform in [0, max force]) | curriculum
-    (the same, its bound growing 0 -> max force over training) | none"""
-    hinf_loss: bool = True
-    """add lambda * L_Hinf to the actor objective and train V_cost"""
-    max_force: float = 50.0
-    """force bound, N (Section 5.4: 0 to 50 N for both biped disturbers): the learned disturber
-    is clipped to it, the uniform one samples up to it, the curriculum grows to it"""
+    """learned | uniform (magnitude uniform in [0, max force]) | curriculum (its bound 0 -> max
+    force) | none"""
+    hinf_loss: bool = True  # add lambda * L_Hinf to the actor objective and train V_cost
+    max_force: float = 50.0  # force bound, N, of every disturber (Section 5.4: 0 to 50 N)
     force_curriculum_iterations: Optional[int] = None
-    """--disturber curriculum: iterations over which the bound grows from 0 to --max-force;
-    default --iterations of the run's start (kept on --resume, so that raising --iterations
-    does not shrink the bound mid-run)"""
+    """--disturber curriculum: iterations over which the bound grows to --max-force; default
+    --iterations at the run's start (kept on --resume)"""
     eta: float = 1.0
-    """initial eta, cost per unit of ||d|| (||d|| = force / max force, C before dt scaling)"""
-    fixed_eta: bool = False
-    """hold eta at --eta (Eq. 7's sub-optimal problem "for a given eta") instead of Algorithm 1's
-    average of sum C / sum ||d||"""
-    lambda_init: float = 1.0
-    """initial Lagrange multiplier lambda of the H-infinity constraint"""
-    lambda_max: float = 10.0
-    """upper bound of lambda (the H-infinity term's weight relative to the normalised PPO
-    advantage); dual descent keeps it in [0, lambda_max]"""
-    alpha: float = 0.05
-    """step size of lambda's dual gradient descent"""
+    """initial eta, cost per unit of ||d|| = force / max force (docs/design.md, "Units of C and
+    ||d||")"""
+    fixed_eta: bool = False  # hold eta at --eta (Eq. 7's problem "for a given eta")
+    lambda_init: float = 1.0  # initial Lagrange multiplier lambda of the H-infinity constraint
+    lambda_max: float = 10.0  # upper bound of lambda: dual descent keeps it in [0, lambda_max]
+    alpha: float = 0.05  # step size of lambda's dual gradient descent
     hinf_gae_lambda: float = 0.0
-    """GAE's lambda for the cost inside the actor's H-infinity term. 0: the paper's per-step
-    h_t, whose one-step difference V_cost(s_t) - V_cost(s_t+1) carries V_cost's error at both
-    states (docs/reproduce_cpu/analysis/). Above 0 (a departure from the paper): the actor sees
-    eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) - A_cost (the cost's GAE), which is h_t at 0;
-    lambda's dual step keeps the per-step h_t"""
-    cost_gamma: float = 0.99
-    """gamma_2 of the paper: discount of the cost, for V_cost and the disturber's return (Eq. 8)"""
+    """GAE lambda of the cost inside the actor's H-infinity term; 0: the paper's one-step h_t
+    (unmeasured on the biped); lambda's step always uses h_t (docs/paper-readings.md, 6)"""
+    cost_gamma: float = 0.99  # gamma_2 of the paper: discount of the cost (V_cost, Eq. 8)
     cost_critic_learning_rate: Optional[float] = None
-    """V_cost's own fixed Adam step size; None: the actor's KL-adapted rate, as V has. h_t
-    differences V_cost, so its error enters the actor's term at every step"""
-    disturber_learning_rate: float = 1e-3
-    """learning rate of the disturber"""
-    disturber_init_std: float = 0.2
-    """initial std of the disturber's Gaussian, in units of max force"""
-    disturber_ent_coef: float = 0.0
-    """entropy bonus of the disturber"""
+    """V_cost's own fixed Adam step size; None: the actor's KL-adapted rate, as V has"""
+    disturber_learning_rate: float = 1e-3  # learning rate of the disturber
+    disturber_init_std: float = 0.2  # initial std of the disturber, in units of max force
+    disturber_ent_coef: float = 0.0  # entropy bonus of the disturber
     eta_min_force_norm: float = 0.05
-    """skip the eta update when the mean ||d|| of a rollout is below this (2.5 N of 50 N): with
-    almost no force, sum C / sum ||d|| measures the cost the pushes do not cause (in the Aliengo
-    script the curriculum's first non-skipped update at ||d|| ~ 1e-3 sent eta to ~110)"""
+    """no eta update when a rollout's mean ||d|| is below this, as sum C / sum ||d|| then
+    measures cost the pushes did not cause (docs/paper-readings.md, 5)"""
 
 
-# ---------------------------------------------------------------------------------------------
-# Environment wrapper: batching, auto-reset, the disturbance field
-# ---------------------------------------------------------------------------------------------
+def validate(args: Args) -> Args:
+    """Resolve --variant and turn every bad flag or combination into one readable error."""
+    if args.variant is not None:
+        run_utils.check_variant(args, VARIANTS, VARIANT_FIELDS)
+    run_utils.check_training_flags(args, DISTURBERS)
+    run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
+    check_bounds(args, ("eta",), 0.0, low_open=True)
+    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
+                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm"), 0.0)
+    run_utils.check_hinf_flags(args)
+    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda"), 0.0, 1.0)
+    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
+    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
+    run_utils.check_layers(args, ("actor_hidden", "critic_hidden"))
+    run_utils.check_schedule_flags(args)
+    check_bounds(args, ("num_devices",), 0)
+    check_bounds(args, ("learning_rate", "disturber_learning_rate", "cost_critic_learning_rate",
+                        "clip_coef", "init_action_std", "disturber_init_std",
+                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
+    if args.impl == "warp":
+        run_utils.check_warp()
+    run_utils.check_episode_length(args, "episode_length_s", A1BipedConfig().dt)
+    run_utils.check_training_names(args)
+    return args
 
 
+# === Environment wrapper: batching, auto-reset, the disturbance field =========================
 def tree_where(mask, on_true, on_false):
     """Per-environment select between two batched pytrees; mask (num_envs,). Leaves without
-    the env axis are on_false's: with --impl warp, MuJoCo Warp's contact buffer (shared by all
-    environments and refilled by every physics step) and its empty arrays."""
+    the env axis (MuJoCo Warp's shared contact buffer, empty arrays) are on_false's."""
     def select(a, b):
         if a.ndim == 0 or a.shape[0] != mask.shape[0]:
             return b
@@ -214,15 +187,9 @@ def tree_where(mask, on_true, on_false):
 
 
 class BatchedEnv:
-    """num_envs copies of the env stepped together; the rollout restarts each where its
-    episode ends.
-
-    Resetting every environment at every step (and selecting) would cost about as much as
-    a physics step; instead a fresh reset state per environment is drawn once per rollout and
-    swapped in where an episode ends. An environment that ends two episodes within one
-    rollout (100 steps = 2 s) starts both from the same draw. (Flat ground only: no terrain
-    curriculum, unlike the Aliengo script.)
-    """
+    """num_envs copies of the env stepped together. The rollout restarts an ended episode from
+    fresh reset states drawn once per rollout, one per env, as a reset of every env at every
+    step would cost a physics step (docs/design.md, "Resets"); flat ground, no curriculum."""
 
     def __init__(self, env: A1BipedEnv, num_envs: int):
         self.env = env
@@ -238,11 +205,7 @@ class BatchedEnv:
         return jax.vmap(self.env.step)(state, action)
 
 
-# ---------------------------------------------------------------------------------------------
-# Networks: actor pi, critic V, cost critic V_cost, disturber d
-# ---------------------------------------------------------------------------------------------
-
-
+# === Networks: actor pi, critic V, cost critic V_cost, disturber d ============================
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
@@ -311,9 +274,10 @@ def gaussian_kl(mean_old, log_std_old, mean, log_std):
                    - 0.5, axis=-1)
 
 
-# Observation normalisation with running statistics (Chan et al.'s parallel update).
 @struct.dataclass
 class RunningStats:
+    """Observation normalisation with running statistics (Chan et al.'s parallel update)."""
+
     mean: jnp.ndarray
     var: jnp.ndarray
     count: jnp.ndarray
@@ -337,11 +301,7 @@ class RunningStats:
         return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
 
 
-# ---------------------------------------------------------------------------------------------
-# Rollout
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "roll out pi_old and d_old": the rollout =====================================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
 
@@ -350,6 +310,7 @@ class Transition(NamedTuple):
     action: jnp.ndarray  # (N, 12)
     log_prob: jnp.ndarray  # (N,) log pi_old(a|s)
     action_mean: jnp.ndarray  # (N, 12) pi_old's mean, for the KL
+    action_log_std: jnp.ndarray  # (N, 12) pi_old's log std, for the KL
     value: jnp.ndarray  # (N,) V_old(s_t)
     cost_value: jnp.ndarray  # (N,) V_cost_old(s_t)
     next_value: jnp.ndarray  # (N,) V_old(s_t+1); 0 after a fall, the final state's at time-out
@@ -385,7 +346,7 @@ class TrainState:
     obs_stats: RunningStats
     privileged_stats: RunningStats
     eta: jnp.ndarray  # H-infinity bound estimate, cost per unit ||d||
-    lam: jnp.ndarray  # lambda, the Lagrange multiplier of the H-infinity constraint
+    lagrange_lambda: jnp.ndarray  # lambda of the H-infinity constraint (".lam" in checkpoints)
     learning_rate: jnp.ndarray
     env_state: object  # batched brax State
     episode_return: jnp.ndarray  # (N,) running sums for logging
@@ -405,10 +366,8 @@ def uses_cost_critic(args: Args) -> bool:
 
 
 def worst_cost_to_go(args: Args) -> float:
-    """V_cost of the absorbing state a fall leads to: the maximum cost C_max = R_task_max at
-    every step from then on, C_max / (1 - gamma_2) (150 with the defaults). V_cost's network
-    predicts V_cost in units of this bound (the paper's 0 <= V_cost <= V_cost_max), so its
-    targets are O(1) like V's and its clipped value loss moves at V's pace."""
+    """V_cost of the absorbing state a fall leads to, C_max / (1 - gamma_2) (150 by default).
+    V_cost's network predicts in units of it, so that its targets are O(1) like V's."""
     return R_TASK_MAX / (1.0 - args.cost_gamma)
 
 
@@ -434,11 +393,9 @@ def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, it
 
 def bootstrap_values(final_value, final_cost_value, fell, cost_value_after_fall):
     """(V(s_t+1), V_cost(s_t+1)) each step bootstraps from. A fall is an absorbing state of
-    maximum cost: no reward (V = 0) and V_cost = C_max / (1 - gamma_2) from then on, so that
-    falling is the worst outcome for the policy, in the reward and in the H-infinity term, and
-    the best for the disturber. (Bootstrapping V_cost = 0 instead made a fall the cheapest
-    outcome: h_t jumped by V_cost(s_t) and lambda * h rewarded falling.) Mid-episode and at a
-    time-out, the critics' values of the step's own successor."""
+    maximum cost (V = 0, V_cost = C_max / (1 - gamma_2)), so that falling is the worst outcome
+    for the policy and the best for the disturber (docs/design.md, "Making the adversarial game
+    work", 2). Otherwise the critics' values of the step's own successor."""
     return (final_value * (1.0 - fell),
             jnp.where(fell > 0, cost_value_after_fall, final_cost_value))
 
@@ -485,23 +442,14 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
                                              (stepped, stepped_values))
 
         transition = Transition(
-            obs=env_state.obs["state"],
-            privileged_obs=env_state.obs["privileged_state"],
-            action=action,
-            log_prob=gaussian_log_prob(action, mean, log_std),
-            action_mean=mean,
-            value=value,
-            cost_value=cost_value,
-            next_value=next_value,
-            next_cost_value=next_cost_value,
-            reward=stepped.reward,
-            cost=stepped.info["cost"],
-            done=stepped.done,
+            obs=env_state.obs["state"], privileged_obs=env_state.obs["privileged_state"],
+            action=action, log_prob=gaussian_log_prob(action, mean, log_std), action_mean=mean,
+            action_log_std=jnp.broadcast_to(log_std, mean.shape), value=value,
+            cost_value=cost_value, next_value=next_value, next_cost_value=next_cost_value,
+            reward=stepped.reward, cost=stepped.info["cost"], done=stepped.done,
             force_norm=jnp.linalg.norm(stepped.info["disturbance"], axis=-1)
             / max(args.max_force, 1e-9),
-            disturber_sample=d_sample,
-            disturber_log_prob=d_log_prob,
-        )
+            disturber_sample=d_sample, disturber_log_prob=d_log_prob)
         episode_return = episode_return + stepped.reward
         episode_length = episode_length + 1
         # info["stood_up"] drops to 0 on a fall, so the episode keeps its own "ever stood up"
@@ -527,19 +475,12 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
     return train_state, transitions, ends
 
 
-# ---------------------------------------------------------------------------------------------
-# Advantages: one GAE, used for the reward (A, targets of V), for the cost (targets of V_cost)
-# and for the disturber's return (Eq. 8)
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "compute advantage estimation": GAE for the reward, the cost, h_t and the ====
+# === disturber's return (Eq. 8), gathered into the update's one typed batch ====================
 def gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """Generalised advantage estimation over a rollout; all arrays (T, N).
-
-    next_values[t] is the value of the step's own successor that the step bootstraps from
-    (bootstrap_values: after a fall the absorbing state's, at a time-out the final state's).
-    The recursion stops at every episode end. Returns (advantages, value targets).
-    """
+    """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t]
+    is what step t bootstraps from (bootstrap_values); the recursion stops at every episode
+    end. Returns (advantages, value targets)."""
     deltas = rewards + gamma * next_values - values
 
     def backward(next_advantage, x):
@@ -552,25 +493,21 @@ def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     return advantages, advantages + values
 
 
-def normalise(x):
+def standardise(x):
     """Zero mean, unit standard deviation over the rollout, as PPO does with its advantage."""
     return (x - x.mean()) / (x.std() + 1e-8)
 
 
 def hinf_term(eta, force_norm, cost, cost_value, next_cost_value):
-    """h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1): the per-step H-infinity
-    constraint of Section 4.2 (the "flexible substitute", required > 0 on average). After a
-    fall V_cost(s_t+1) is the absorbing maximum (bootstrap_values), so h_t is at its lowest."""
+    """h_t = eta ||d_t|| - C_t + V_cost(s_t) - V_cost(s_t+1) (Eq. 11): the per-step H-infinity
+    constraint of Section 4.2, required > 0 on average; lowest at a fall (bootstrap_values)."""
     return eta * force_norm - cost + cost_value - next_cost_value
 
 
 def hinf_term_gae(eta, transitions: Transition, args: Args):
-    """h_t with the cost's one-step temporal difference replaced by its GAE (--hinf-gae-lambda).
-
-    With delta_t = C_t + gamma_2 V_cost(s_t+1) - V_cost(s_t), h_t = eta ||d_t|| - (1 - gamma_2)
-    V_cost(s_t+1) - delta_t. Summing delta over the next steps, as GAE does, cancels most of
-    V_cost(s_t+1)'s error (its weight in the term falls from 1 to 1 - gamma_2 lambda, 0.06 at
-    0.95), as the reward's advantage already does. At lambda 0 it is h_t."""
+    """h_t with the cost's one-step temporal difference replaced by its GAE (--hinf-gae-lambda):
+    eta ||d_t|| - (1 - gamma_2) V_cost(s_t+1) - A_cost,t, which is h_t at lambda 0 and carries
+    less of V_cost(s_t+1)'s error (docs/paper-readings.md, 6)."""
     cost_advantage, _ = gae(transitions.cost, transitions.cost_value,
                             transitions.next_cost_value, transitions.done, args.cost_gamma,
                             args.hinf_gae_lambda)
@@ -580,85 +517,83 @@ def hinf_term_gae(eta, transitions: Transition, args: Args):
 
 def disturber_advantage(transitions: Transition, eta, args: Args):
     """The disturber's advantage for Eq. 8, maximise E[sum_t gamma_2^t (C_t - eta ||d_t||)]:
-    GAE with gamma_2 over its reward C_t - eta ||d_t||, with V_cost as its value function (the
-    paper's "value function of the disturber") and a fall's absorbing maximum cost
-    (bootstrap_values).
-
-    A push's effect on C arrives over many steps (a 100 N push on the standing Aliengo: C up
-    0.03 after 1 step, 0.49 after 5, 1.02 after 10, a fall by step 25). The one-step advantage
-    C_t - eta ||d_t|| of Eq. 10 sees the penalty at once and almost none of that cost, and
-    taught the disturber to stop pushing; "one-step decision problem" (Section 4.1) describes d
-    as a map from state to force, not its horizon.
-    """
+    GAE with gamma_2 over C_t - eta ||d_t||, V_cost its value function; not Eq. 10's one-step
+    C_t - eta ||d_t||, as a push's cost arrives over many steps (docs/design.md, "Making the
+    adversarial game work", 1)."""
     advantage, _ = gae(transitions.cost - eta * transitions.force_norm, transitions.cost_value,
                        transitions.next_cost_value, transitions.done, args.cost_gamma,
                        args.gae_lambda)
     return advantage
 
 
+class Batch(NamedTuple):
+    """Every array the losses read, built once by training_batch: (T, N, ...) each, a
+    minibatch's (B, ...). None where the configuration trains no network that reads it."""
+
+    obs: jnp.ndarray  # (T, N, 270) actor observation, raw
+    privileged_obs: jnp.ndarray  # (T, N, 74) critic / disturber observation, raw
+    action: jnp.ndarray  # (T, N, 12)
+    log_prob: jnp.ndarray  # (T, N) log pi_old(a|s)
+    action_mean: jnp.ndarray  # (T, N, 12) pi_old's mean
+    action_log_std: jnp.ndarray  # (T, N, 12) pi_old's log std
+    value: jnp.ndarray  # (T, N) V_old(s_t)
+    returns: jnp.ndarray  # (T, N) V's targets
+    advantage: jnp.ndarray  # (T, N) A_t, standardised
+    cost_value: Optional[jnp.ndarray] = None  # (T, N) V_cost_old(s_t), cost units
+    cost_returns: Optional[jnp.ndarray] = None  # (T, N) V_cost's targets, cost units
+    h: Optional[jnp.ndarray] = None  # (T, N) the actor's h_t, standardised (--hinf-loss)
+    disturber_sample: Optional[jnp.ndarray] = None  # (T, N, 3) d_old's Gaussian sample
+    disturber_log_prob: Optional[jnp.ndarray] = None  # (T, N) log d_old(sample|s)
+    disturber_advantage: Optional[jnp.ndarray] = None  # (T, N) standardised
+
+
 def training_batch(args: Args, transitions: Transition, eta):
-    """Algorithm 1's "compute advantage estimation", for the reward (A, V's targets), the cost
-    (V_cost's targets), the H-infinity term h_t and the disturber's return. Returns (the
-    update's per-transition arrays, (T, N, ...) each; raw h_t, whose mean drives lambda; the
-    diagnostics of V_cost's fit and of the actor's H-infinity term, logged under hinf/)."""
-    advantages, returns = gae(transitions.reward, transitions.value, transitions.next_value,
-                              transitions.done, args.gamma, args.gae_lambda)
-    batch = {
-        "obs": transitions.obs, "privileged_obs": transitions.privileged_obs,
-        "action": transitions.action, "log_prob": transitions.log_prob,
-        "action_mean": transitions.action_mean, "value": transitions.value,
-        "return": returns, "advantage": normalise(advantages),
-    }
-    diagnostics = {}
-    if uses_cost_critic(args):
-        _, cost_returns = gae(transitions.cost, transitions.cost_value,
-                              transitions.next_cost_value, transitions.done, args.cost_gamma,
+    """Algorithm 1's "compute advantage estimation". Returns (the Batch; raw h_t (T, N), whose
+    mean drives lambda; the diagnostics of V_cost's fit and of the actor's h_t, for hinf/)."""
+    tr = transitions
+    advantages, returns = gae(tr.reward, tr.value, tr.next_value, tr.done, args.gamma,
                               args.gae_lambda)
-        batch.update(cost_value=transitions.cost_value, cost_return=cost_returns)
+    advantage = standardise(advantages)
+    diagnostics, cost = {}, {}
+    if uses_cost_critic(args):
+        _, cost_returns = gae(tr.cost, tr.cost_value, tr.next_cost_value, tr.done,
+                              args.cost_gamma, args.gae_lambda)
+        cost = dict(cost_value=tr.cost_value, cost_returns=cost_returns)
         # V_cost's error against its own targets before the update, in cost units
         diagnostics["cost_value_rmse"] = jnp.sqrt(jnp.mean(
-            jnp.square(cost_returns - transitions.cost_value)))
-    h = jnp.zeros_like(transitions.cost)
+            jnp.square(cost_returns - tr.cost_value)))
+    h, h_actor_standardised = jnp.zeros_like(tr.cost), None
     if args.hinf_loss:
-        h = hinf_term(eta, transitions.force_norm, transitions.cost, transitions.cost_value,
-                      transitions.next_cost_value)
-        # The actor's gradient sees h_t as it sees the advantage, normalised over the rollout,
-        # so lambda weighs the constraint against the task on one scale. Raw h_t is not
-        # centred (its mean is near eta ||d|| - C, about -0.7 early: for the actor's gradient a
-        # constant only adds noise, as a missing baseline does) and its scale follows C,
-        # V_cost and the falls' absorbing cost, so lambda * h_t could outweigh the normalised
-        # PPO advantage by orders of magnitude. The dual step keeps the raw mean.
-        h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, transitions, args)
-        batch["h"] = normalise(h_actor)
-        diagnostics.update(h_actor_std=jnp.std(h_actor),  # what the normalisation divides by
-                           h_advantage_corr=jnp.mean(batch["h"] * batch["advantage"]))
+        h = hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
+        # the actor sees h_t standardised, as the advantage, so that lambda weighs the two on
+        # one scale; the dual step keeps the raw mean (docs/design.md, "Making the adversarial
+        # game work", 4)
+        h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, tr, args)
+        h_actor_standardised = standardise(h_actor)
+        diagnostics.update(h_actor_std=jnp.std(h_actor),  # what the standardisation divides by
+                           h_advantage_corr=jnp.mean(h_actor_standardised * advantage))
+    disturber = {}
     if args.disturber == "learned":
-        batch.update(disturber_sample=transitions.disturber_sample,
-                     disturber_log_prob=transitions.disturber_log_prob,
-                     disturber_advantage=normalise(disturber_advantage(transitions, eta, args)))
+        disturber = dict(disturber_sample=tr.disturber_sample,
+                         disturber_log_prob=tr.disturber_log_prob,
+                         disturber_advantage=standardise(disturber_advantage(tr, eta, args)))
+    batch = Batch(obs=tr.obs, privileged_obs=tr.privileged_obs, action=tr.action,
+                  log_prob=tr.log_prob, action_mean=tr.action_mean,
+                  action_log_std=tr.action_log_std, value=tr.value, returns=returns,
+                  advantage=advantage, h=h_actor_standardised, **cost, **disturber)
     return batch, h, diagnostics
 
 
-# ---------------------------------------------------------------------------------------------
-# Losses
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "update pi and d": the losses =================================================
 def clipped_surrogate(ratio, advantage, clip_coef):
     """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
     return jnp.mean(jnp.minimum(ratio * advantage,
                                 jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
 
 
-def hinf_loss(ratio, h, clip_coef):
-    """L_Hinf(pi) = E[eta ||d|| - C_pi + V_cost(s) - V_cost(s')], made a function of pi.
-
-    The paper writes L_Hinf with C_pi, which depends on pi only through the actions taken, so
-    as written it has no gradient. As PPO does for the advantage, the per-step h_t of the
-    rollout is importance-weighted by ratio = pi(a|s) / pi_old(a|s) and clipped the same way.
-    training_batch passes h_t normalised over the rollout (see there); the dual step of lambda
-    uses the raw mean of h_t.
-    """
+def hinf_surrogate(ratio, h, clip_coef):
+    """L_Hinf(pi), to maximise: the rollout's h_t weighted by the PPO ratio pi / pi_old and
+    clipped, since the paper's E[... - C_pi ...] has no gradient in pi as written."""
     return clipped_surrogate(ratio, h, clip_coef)
 
 
@@ -667,62 +602,57 @@ def clipped_value_loss(value, old_value, target, clip_coef):
     return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
 
 
-def actor_critic_loss(params, batch, networks: Networks, stats, lam, args):
+def actor_critic_loss(params, batch: Batch, networks: Networks, stats, lagrange_lambda, args):
     """-(L_PPO_actor + lambda L_Hinf) + value losses - entropy bonus, on one minibatch
     (Eq. 12: pi = argmax L_PPO_actor(pi) + lambda L_Hinf(pi)). stats: (obs_stats,
     privileged_stats)."""
     obs_stats, privileged_stats = stats
-    obs_norm = obs_stats.normalise(batch["obs"])
-    privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
+    obs_norm = obs_stats.normalise(batch.obs)
+    privileged_obs_norm = privileged_stats.normalise(batch.privileged_obs)
     mean, log_std = networks.actor.apply(params["actor"], obs_norm)
-    log_prob = gaussian_log_prob(batch["action"], mean, log_std)
-    ratio = jnp.exp(log_prob - batch["log_prob"])
-    ppo_objective = clipped_surrogate(ratio, batch["advantage"], args.clip_coef)
+    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    ratio = jnp.exp(log_prob - batch.log_prob)
+    ppo_objective = clipped_surrogate(ratio, batch.advantage, args.clip_coef)
     entropy = jnp.mean(gaussian_entropy(log_std))
     objective = ppo_objective
     metrics = {}
     if args.hinf_loss:
-        l_hinf = hinf_loss(ratio, batch["h"], args.clip_coef)
-        objective = ppo_objective + lam * l_hinf
+        l_hinf = hinf_surrogate(ratio, batch.h, args.clip_coef)
+        objective = ppo_objective + lagrange_lambda * l_hinf
         metrics.update(l_hinf_surrogate=l_hinf)
 
     value = networks.critic.apply(params["critic"], privileged_obs_norm)
-    value_loss = clipped_value_loss(value, batch["value"], batch["return"], args.clip_coef)
+    value_loss = clipped_value_loss(value, batch.value, batch.returns, args.clip_coef)
     cost_value_loss = 0.0
     if uses_cost_critic(args):  # in units of worst_cost_to_go, as the network predicts it
         scale = worst_cost_to_go(args)
         cost_value_loss = clipped_value_loss(
             networks.cost_critic.apply(params["cost_critic"], privileged_obs_norm),
-            batch["cost_value"] / scale, batch["cost_return"] / scale, args.clip_coef)
+            batch.cost_value / scale, batch.cost_returns / scale, args.clip_coef)
         metrics.update(cost_value_loss=cost_value_loss)
     loss = -objective + args.vf_coef * (value_loss + cost_value_loss) - args.ent_coef * entropy
-    kl = jnp.mean(gaussian_kl(batch["action_mean"], batch["action_log_std"], mean, log_std))
+    kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
     metrics.update(ppo_objective=ppo_objective, value_loss=value_loss, entropy=entropy, kl=kl,
                    clip_fraction=jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef))
     return loss, metrics
 
 
-def disturber_loss(disturber_params, batch, disturber, privileged_stats, args):
+def disturber_loss(disturber_params, batch: Batch, disturber, privileged_stats, args):
     """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
     disturber_advantage)."""
-    privileged_obs_norm = privileged_stats.normalise(batch["privileged_obs"])
+    privileged_obs_norm = privileged_stats.normalise(batch.privileged_obs)
     mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
-    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
-    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
-    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
+    log_prob = gaussian_log_prob(batch.disturber_sample, mean, log_std)
+    ratio = jnp.exp(log_prob - batch.disturber_log_prob)
+    objective = clipped_surrogate(ratio, batch.disturber_advantage, args.clip_coef)
     entropy = jnp.mean(gaussian_entropy(log_std))
     loss = -objective - args.disturber_ent_coef * entropy
     return loss, {"disturber_objective": objective, "disturber_entropy": entropy}
 
 
-# ---------------------------------------------------------------------------------------------
-# Update: PPO epochs x minibatches for the actor and critics, PPO for the disturber
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "update pi and d": PPO epochs x minibatches ===================================
 def make_optimiser():
-    """Adam with the learning rate as state (for the KL schedule). Gradients reach it clipped
-    network by network (clip_each_network)."""
+    """Adam with the learning rate as state (for the KL schedule)."""
     return optax.inject_hyperparams(optax.adam)
 
 
@@ -733,11 +663,9 @@ def clip_grad_norm(grads, max_norm: float):
 
 
 def clip_each_network(grads: dict, max_norm: float):
-    """Each network's gradient (each top-level entry) clipped to max_norm on its own. Returns
-    (clipped gradients, {name: norm before clipping}). One global clip made the actor's gradient
-    depend on the critics' errors: at initialisation the norms were actor 1.6, V 0.09 and
-    V_cost 220 (C is not dt-scaled), so the actor's gradient was scaled by 1/220, by a factor
-    that then drifted as V_cost fitted (Adam's moment estimates lag such drifts)."""
+    """Each network's gradient (each top-level entry) clipped to max_norm on its own, so that
+    the critics' errors do not scale the actor's step (docs/design.md, "Making the adversarial
+    game work", 3). Returns (clipped gradients, {name: norm before clipping})."""
     clipped = {name: clip_grad_norm(g, max_norm) for name, g in grads.items()}
     return ({name: g for name, (g, _) in clipped.items()},
             {name: norm for name, (_, norm) in clipped.items()})
@@ -752,21 +680,18 @@ def adapt_learning_rate(learning_rate, kl, desired_kl):
     return jnp.clip(learning_rate, 1e-5, 1e-2)
 
 
-def update(args, networks: Networks, optimisers, train_state: TrainState, batch: dict):
+def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, batch: Batch):
     """update_epochs passes over the rollout, each in num_minibatches minibatches: a gradient
     step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
     disturber. Returns (train state with the new networks, the losses' means)."""
     optimiser, disturber_optimiser = optimisers
-    # the actor's log std is state-independent: pi_old's is the parameter before the update
-    batch = {**batch, "action_log_std": jnp.broadcast_to(
-        train_state.params["actor"]["params"]["log_std"], batch["action"].shape)}
     stats = (train_state.obs_stats, train_state.privileged_stats)
     steps_per_minibatch = args.rollout_length // args.num_minibatches
 
     def minibatch_step(carry, minibatch):
         params, opt_state, d_params, d_opt_state, learning_rate = carry
         grads, metrics = jax.grad(actor_critic_loss, has_aux=True)(
-            params, minibatch, networks, stats, train_state.lam, args)
+            params, minibatch, networks, stats, train_state.lagrange_lambda, args)
         grads, grad_norms = clip_each_network(grads, args.max_grad_norm)
         metrics.update({f"grad_norm_{name}": norm for name, norm in grad_norms.items()})
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
@@ -789,19 +714,17 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
-        # Each env's T steps in a random order of its own, cut into M slices of T / M steps; a
-        # minibatch holds one slice of every env (N x T / M transitions). Shuffling along time
-        # only keeps the env axis in place, so with the envs split over devices every device
-        # shuffles its own envs, without communication and as on one device.
+        # each env's T steps in a random order of its own, cut into M slices of T / M steps: a
+        # minibatch is one slice of every env, N x T / M transitions, in flat rows, env-major
+        # (shuffled along time only, so each device shuffles its own envs: docs/design.md,
+        # "Minibatches")
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
 
-        def minibatches_of(x):  # (T, N, ...) -> (M, N x T / M, ...), rows env-major
+        def minibatches_of(x):  # (T, N, ...) -> (M, N x T / M, ...)
             x = x[time_order, env_index].reshape(
                 (args.num_minibatches, steps_per_minibatch) + x.shape[1:])
-            # flat rows feed the networks' matmuls ~10% faster than (T / M, N) on a CPU; env-major,
-            # each device's rows stay one block
             return jnp.swapaxes(x, 1, 2).reshape((args.num_minibatches, -1) + x.shape[3:])
 
         return jax.lax.scan(minibatch_step, carry, jax.tree.map(minibatches_of, batch))
@@ -817,17 +740,11 @@ def update(args, networks: Networks, optimisers, train_state: TrainState, batch:
     return train_state, jax.tree.map(jnp.mean, metrics)
 
 
-# ---------------------------------------------------------------------------------------------
-# Algorithm 1: one training iteration
-# ---------------------------------------------------------------------------------------------
-
-
-def dual_update(lam, mean_h, alpha, lambda_max):
-    """lambda <- lambda - alpha L_Hinf (Algorithm 1), kept in [0, lambda_max]: dual gradient
-    descent grows lambda while the constraint E[h] > 0 is violated and shrinks it while it
-    holds. The bound keeps a long violation (E[h] < 0 for many iterations) from making the
-    H-infinity term outweigh the task's advantage without limit."""
-    return jnp.clip(lam - alpha * mean_h, 0.0, lambda_max)
+# === Algorithm 1, the last lines: the dual step of lambda and the eta average; one iteration ====
+def dual_update(lagrange_lambda, mean_h, alpha, lambda_max):
+    """lambda <- lambda - alpha L_Hinf (Algorithm 1), kept in [0, lambda_max]: lambda grows
+    while the constraint E[h] > 0 is violated, shrinks while it holds, and stays bounded."""
+    return jnp.clip(lagrange_lambda - alpha * mean_h, 0.0, lambda_max)
 
 
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
@@ -841,19 +758,20 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
 def train_step(args, batched_env, networks: Networks, optimisers, train_state: TrainState):
     """One iteration of Algorithm 1. Returns (the next train state, the iteration's metrics)."""
     # Roll out pi_old and d_old: transitions (s, a, d, R, C, s') of every environment
-    rollout_log_std = train_state.disturber_params["params"]["log_std"]  # d_old's
+    disturber_log_std_old = train_state.disturber_params["params"]["log_std"]
     train_state, transitions, ends = rollout(args, batched_env, networks, train_state)
 
     # Compute advantage estimation: A for the reward, V_cost's targets, h_t, the disturber's return
     batch, h, diagnostics = training_batch(args, transitions, train_state.eta)
 
     # Update pi (PPO + lambda L_Hinf), V and V_cost, and the disturber (PPO on C - eta ||d||)
-    train_state, losses = update(args, networks, optimisers, train_state, batch)
+    train_state, losses = ppo_update(args, networks, optimisers, train_state, batch)
 
     # lambda <- lambda - alpha L_Hinf: dual gradient descent on the H-infinity constraint
     l_hinf = jnp.mean(h)
-    lam = (dual_update(train_state.lam, l_hinf, args.alpha, args.lambda_max) if args.hinf_loss
-           else train_state.lam)
+    lagrange_lambda = (dual_update(train_state.lagrange_lambda, l_hinf, args.alpha,
+                                   args.lambda_max) if args.hinf_loss
+                       else train_state.lagrange_lambda)
 
     # eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (or held with --fixed-eta)
     eta, eta_skipped = eta_update(train_state.eta, jnp.sum(transitions.cost),
@@ -863,20 +781,20 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
         eta, eta_skipped = train_state.eta, jnp.array(True)
 
     train_state = train_state.replace(
-        lam=lam, eta=eta, iteration=train_state.iteration + 1,
+        lagrange_lambda=lagrange_lambda, eta=eta, iteration=train_state.iteration + 1,
         obs_stats=train_state.obs_stats.update(transitions.obs),
         privileged_stats=train_state.privileged_stats.update(transitions.privileged_obs))
     metrics = iteration_metrics(args, batched_env.env.dt, train_state, transitions, ends,
-                                losses, l_hinf, diagnostics, eta_skipped, rollout_log_std)
+                                losses, l_hinf, diagnostics, eta_skipped, disturber_log_std_old)
     return train_state, metrics
 
 
+# === Logging ===================================================================================
 def push_and_noise(disturber_sample, log_std, max_force):
     """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
-    mean force over a rollout (from E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip
-    ignored) and its Gaussian's std. force_N mixes the two: at the start it is almost all noise
-    (std 0.2 of the max force, about 32 N in norm), which PPO then shrinks as it learns where to
-    push."""
+    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
+    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
+    does")."""
     sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
     mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
     return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
@@ -884,7 +802,7 @@ def push_and_noise(disturber_sample, log_std, max_force):
 
 
 def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
-                      diagnostics, eta_skipped, rollout_log_std):
+                      diagnostics, eta_skipped, disturber_log_std_old):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
     and "finite": False when a network, eta, lambda or a loss is NaN or inf (the loop stops)."""
     episodes = jnp.sum(ends.done)
@@ -894,50 +812,56 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
                          jnp.nan)
 
     charts = {
-        "episodes": episodes,
-        "episode_return": per_episode(ends.episode_return),
+        "episodes": episodes, "episode_return": per_episode(ends.episode_return),
         "episode_length_s": per_episode(ends.episode_length) * dt,
         "fall_fraction": per_episode(ends.fell),  # = falls per episode: a fall ends the episode
         "episode_stood_up": per_episode(ends.episode_stood_up),  # ended episodes that stood up
         "stood_up": jnp.mean(ends.stood_up),  # fraction of env steps up on the hind legs
         # Table 1's r_ori in [0, 1] (1: body x-axis along v*), from its dt-scaled term
         "r_ori": jnp.mean(ends.reward_terms["orientation"]) / (REWARD_SCALES["orientation"] * dt),
-        "reward": jnp.mean(transitions.reward),
-        "task_reward": jnp.mean(ends.task_reward),
-        "cost": jnp.mean(transitions.cost),
-        "learning_rate": train_state.learning_rate,
+        "reward": jnp.mean(transitions.reward), "task_reward": jnp.mean(ends.task_reward),
+        "cost": jnp.mean(transitions.cost), "learning_rate": train_state.learning_rate,
         "value_mean": jnp.mean(transitions.value),
     }
-    hinf = {
-        "eta": train_state.eta,
-        "lambda": train_state.lam,
-        "l_hinf": l_hinf,
-        "force_N": jnp.mean(transitions.force_norm) * args.max_force,
-        "eta_update_skipped": eta_skipped.astype(jnp.float32),
-        **diagnostics,
-    }
+    hinf = {"eta": train_state.eta, "lambda": train_state.lagrange_lambda, "l_hinf": l_hinf,
+            "force_N": jnp.mean(transitions.force_norm) * args.max_force,
+            "eta_update_skipped": eta_skipped.astype(jnp.float32), **diagnostics}
     if "l_hinf_surrogate" in losses:
         hinf["l_hinf_surrogate"] = losses.pop("l_hinf_surrogate")
     if args.disturber == "learned":
         hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
-            transitions.disturber_sample, rollout_log_std, args.max_force)
+            transitions.disturber_sample, disturber_log_std_old, args.max_force)
     reward_terms = {name: jnp.mean(value) for name, value in ends.reward_terms.items()}
     metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf,
                                         "reward_terms": reward_terms})
     finite = jnp.array(True)
     for leaf in jax.tree.leaves((train_state.params, train_state.disturber_params,
-                                 train_state.eta, train_state.lam, losses["value_loss"],
-                                 losses.get("cost_value_loss", 0.0))):
+                                 train_state.eta, train_state.lagrange_lambda,
+                                 losses["value_loss"], losses.get("cost_value_loss", 0.0))):
         finite &= jnp.all(jnp.isfinite(leaf))
     metrics["finite"] = finite
     return metrics
 
 
-# ---------------------------------------------------------------------------------------------
-# Setup: the env, networks and optimisers of a run, the initial state, the jitted step
-# ---------------------------------------------------------------------------------------------
+class Logger(run_utils.MetricsLog):
+    """The metrics log (run_utils.MetricsLog) with the biped's progress line."""
+
+    def line(self, iteration: int, metrics: dict) -> str:
+        def v(key, spec):
+            return show(metrics.get(key), spec)
+
+        sps = show(None if iteration == self.compiled else metrics["charts/steps_per_s"], "7,.0f")
+        return (f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | {sps} sps | return "
+                f"{v('charts/episode_return', '6.2f')} | len "
+                f"{v('charts/episode_length_s', '5.1f')} s | up {v('charts/stood_up', '.2f')} | "
+                f"r_ori {v('charts/r_ori', '.3f')} | task {v('charts/task_reward', '.3f')} | "
+                f"cost {v('charts/cost', '.3f')} | |d| {v('hinf/force_N', '4.1f')} N (push "
+                f"{v('hinf/push_N', '4.1f')}) | eta {v('hinf/eta', '.3f')} | lambda "
+                f"{v('hinf/lambda', '.3f')} | L_Hinf {v('hinf/l_hinf', '+.3f')} | kl "
+                f"{v('losses/kl', '.4f')}")
 
 
+# === Setup: the env, networks and optimisers of a run, the initial state, the jitted step =====
 def make_training(args: Args):
     """The env, its batched wrapper, the four networks and the two optimisers of a run."""
     try:
@@ -970,24 +894,17 @@ def init_train_state(args, batched_env, networks: Networks, optimisers, mesh):
         }
         disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
         return TrainState(
-            params=params,
-            opt_state=optimiser.init(params),
-            disturber_params=disturber_params,
+            params=params, opt_state=optimiser.init(params), disturber_params=disturber_params,
             disturber_opt_state=disturber_optimiser.init(disturber_params),
             obs_stats=RunningStats.create(obs_size),
-            privileged_stats=RunningStats.create(privileged_size),
-            eta=jnp.float32(args.eta),
-            lam=jnp.float32(args.lambda_init),
+            privileged_stats=RunningStats.create(privileged_size), eta=jnp.float32(args.eta),
+            lagrange_lambda=jnp.float32(args.lambda_init),
             learning_rate=jnp.float32(args.learning_rate),
             # each env's first episode at a random point of its clock, as legged_gym starts
             env_state=legged.spread_episode_starts(batched_env.reset(k_env), k_clock,
                                                    batched_env.env.episode_steps),
-            episode_return=jnp.zeros(args.num_envs),
-            episode_length=jnp.zeros(args.num_envs),
-            episode_stood_up=jnp.zeros(args.num_envs),
-            iteration=jnp.int32(0),
-            rng=rng,
-        )
+            episode_return=jnp.zeros(args.num_envs), episode_length=jnp.zeros(args.num_envs),
+            episode_stood_up=jnp.zeros(args.num_envs), iteration=jnp.int32(0), rng=rng)
 
     sharding = run_utils.state_sharding(jax.eval_shape(init), mesh, PER_ENV_FIELDS)
     return jax.jit(init, out_shardings=sharding)(), sharding
@@ -1002,119 +919,10 @@ def make_train_step(args, batched_env, networks: Networks, optimisers, sharding)
                    donate_argnums=0)
 
 
-# ---------------------------------------------------------------------------------------------
-# Logging
-# ---------------------------------------------------------------------------------------------
-
-
-def show(value, spec: str) -> str:
-    """value in format spec, or "-" in the same width where nothing was measured (None)."""
-    return format(value, spec) if value is not None else "-".center(len(format(0.0, spec)))
-
-
-class Logger:
-    """One line to stdout every log_every iterations, every iteration to
-    runs/{run_name}/metrics.jsonl, and to wandb with --track, under the same keys."""
-
-    def __init__(self, args: Args, run_dir: str, write: bool = True, start_iteration: int = 0):
-        self.args = args  # the log is cut back to start_iteration: each iteration is one line
-        self.compiled = start_iteration + 1  # its time is mostly the compile's: no throughput
-        self.file = run_utils.open_log(run_dir, start_iteration) if write else open(os.devnull,
-                                                                                    "a")
-        self.write = write
-        self.wandb = None
-        if args.track and write:
-            import wandb
-
-            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity,
-                                    name=args.run_name, config=dataclasses.asdict(args),
-                                    dir=run_dir, resume="allow")
-
-    def log(self, iteration: int, metrics: dict):
-        record = {"iteration": iteration, **metrics}
-        self.file.write(json.dumps(record) + "\n")
-        self.file.flush()
-        if self.wandb is not None:
-            self.wandb.log(metrics, step=iteration)
-        if self.write and (iteration % self.args.log_every == 0
-                           or iteration == self.args.iterations):
-            def v(key, spec):
-                return show(metrics.get(key), spec)
-
-            sps = show(None if iteration == self.compiled else metrics['charts/steps_per_s'],
-                       '7,.0f')
-            print(f"it {iteration:5d} | steps {metrics['env_steps']:>10,d} | {sps} sps | return "
-                  f"{v('charts/episode_return', '6.2f')} | len "
-                  f"{v('charts/episode_length_s', '5.1f')} s | up {v('charts/stood_up', '.2f')} | "
-                  f"r_ori {v('charts/r_ori', '.3f')} | task {v('charts/task_reward', '.3f')} | "
-                  f"cost {v('charts/cost', '.3f')} | |d| {v('hinf/force_N', '4.1f')} N (push "
-                  f"{v('hinf/push_N', '4.1f')}) | eta {v('hinf/eta', '.3f')} | lambda "
-                  f"{v('hinf/lambda', '.3f')} | L_Hinf {v('hinf/l_hinf', '+.3f')} | kl "
-                  f"{v('losses/kl', '.4f')}", flush=True)
-
-    def close(self):
-        self.file.close()
-        if self.wandb is not None:
-            self.wandb.finish()
-
-
-# ---------------------------------------------------------------------------------------------
-# Flags, policy file, main
-# ---------------------------------------------------------------------------------------------
-
-
-def validate(args: Args) -> Args:
-    """Resolve --variant and turn every bad flag or combination into one readable error."""
-    if args.variant is not None:
-        run_utils.check_variant(args, VARIANTS, VARIANT_FIELDS)
-    run_utils.check_finite(args)
-    run_utils.check_seed(args.seed)
-    run_utils.check_processes(args)
-    run_utils.check_choice(args.disturber, DISTURBERS, "disturber", "disturber")
-    run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
-    check_bounds(args, ("eta",), 0.0, low_open=True)
-    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
-                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm"), 0.0)
-    if args.disturber != "none" and args.max_force == 0:
-        raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; "
-                        "use --disturber none")
-    if not args.lambda_max >= args.lambda_init:
-        raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
-                        f"got {args.lambda_max}")
-    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda"), 0.0, 1.0)
-    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
-    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
-    run_utils.check_layers(args, ("actor_hidden", "critic_hidden"))
-    if args.force_curriculum_iterations is None:
-        args.force_curriculum_iterations = args.iterations
-    check_bounds(args, ("num_envs", "rollout_length", "iterations", "update_epochs",
-                        "num_minibatches", "log_every", "save_every",
-                        "force_curriculum_iterations"), 1)
-    if args.rollout_length % args.num_minibatches:  # a minibatch = T / M steps of every env
-        raise UserError(f"--num-minibatches: {args.num_minibatches} does not divide "
-                        f"--rollout-length {args.rollout_length}")
-    check_bounds(args, ("num_devices",), 0)
-    check_bounds(args, ("learning_rate", "disturber_learning_rate", "cost_critic_learning_rate",
-                        "clip_coef",
-                        "init_action_std", "disturber_init_std", "episode_length_s",
-                        "max_grad_norm"), 0.0, low_open=True)
-    if args.impl == "warp":
-        run_utils.check_warp()
-    run_utils.check_episode_length(args, "episode_length_s", A1BipedConfig().dt)
-    variant = args.variant or f"{args.disturber}{'-hinf' if args.hinf_loss else ''}"
-    run_utils.check_names(args, lambda: f"{args.exp_name}__{variant}__{args.seed}__"
-                                        f"{int(time.time())}")
-    return args
-
-
 def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv):
-    """Policy-only file for evaluation and export: actor weights, the actor observation's
-    normaliser, and what a user needs to run it (JSON in "__meta__")."""
-    actor_params, obs_stats = run_utils.to_host((train_state.params["actor"],
-                                                 train_state.obs_stats))
-    arrays = {f"actor{k}": v for k, v in run_utils.flatten_with_names(actor_params).items()}
-    arrays["obs_mean"] = np.asarray(obs_stats.mean)
-    arrays["obs_var"] = np.asarray(obs_stats.var)
+    """Policy-only file for evaluation and export (run_utils.write_policy): the actor and what
+    a user needs to run it (JSON in "__meta__")."""
+    actor, obs_stats = run_utils.to_host((train_state.params["actor"], train_state.obs_stats))
     meta = {
         "script": os.path.basename(__file__), "robot": "a1_biped",
         "iteration": int(train_state.iteration),
@@ -1125,20 +933,18 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv)
         "control_dt": env.dt, "normaliser_clip": 10.0,
         "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
     }
-    run_utils.write_npz(path, arrays, meta)
+    run_utils.write_policy(path, {"actor": actor}, obs_stats, meta)
 
 
+# === main ======================================================================================
 # float32 values a rollout stores per env and step (observation, privileged observation, action
-# and its mean, force, scalars), for run_utils.check_memory's lower bound
+# and its mean and log std, force, scalars), for run_utils.check_memory's lower bound
 ROLLOUT_FLOATS = (A1BipedConfig().history_length * legged.PROPRIO_SIZE
-                  + sum(size for _, size in a1_biped.PRIVILEGED_LAYOUT) + 2 * 12 + 3 + 8)
-
+                  + sum(size for _, size in a1_biped.PRIVILEGED_LAYOUT) + 3 * 12 + 3 + 8)
 # What --resume may change: how long the run goes on and where it runs; the rest is the
 # checkpoint's (run_utils.resumed_args refuses a different value).
 RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_processes",
                      "process_id", "log_every", "save_every", "track")
-
-
 # the CPU recipe (README.md), which a run on a machine without a GPU is pointed to
 CPU_COMMAND = ("python hinf_ppo_a1_biped.py --variant ours --num-envs 512 --rollout-length 24 "
                "--iterations 500")
@@ -1146,50 +952,15 @@ CPU_COMMAND = ("python hinf_ppo_a1_biped.py --variant ours --num-envs 512 --roll
 
 def main(args: Args) -> dict:
     """Trains; returns the last iteration's metrics. Raises UserError for bad input."""
-    run_utils.use_compile_cache()
-    if args.resume:  # the checkpoint's run, continued longer or on other devices if asked
-        args = run_utils.resumed_args(args, Args, RESUME_CHANGEABLE)
-    args = validate(args)
-    run_utils.connect_processes(args.coordinator_address, args.num_processes, args.process_id)
-    mesh = run_utils.make_mesh(args.num_devices, args.num_envs, args.impl)
-    run_utils.check_memory(mesh.devices.flat, args.num_envs, args.rollout_length, ROLLOUT_FLOATS)
-    report = print if run_utils.is_main_process() else (lambda *_, **__: None)
+    args, mesh, report = run_utils.start_training(args, Args, RESUME_CHANGEABLE, validate,
+                                                  ROLLOUT_FLOATS)
     env, batched_env, networks, optimisers = make_training(args)  # (an env error: no folder)
-    with run_utils.run_folder(args, args.resume, args.start_over, report) as run_dir:
-        train_state, sharding = init_train_state(args, batched_env, networks, optimisers, mesh)
-        if args.resume:
-            train_state = run_utils.to_devices(run_utils.load_checkpoint(args.resume, train_state),
-                                               sharding)
-            report(f"resumed from {args.resume} at iteration {int(train_state.iteration)} of "
-                   f"{args.iterations}", flush=True)
-        step = make_train_step(args, batched_env, networks, optimisers, sharding)
-
-        checkpoint_path = os.path.join(run_dir, "checkpoint.npz")
-        policy_path = os.path.join(run_dir, "policy.npz")
-
-        def save(train_state):
-            run_utils.save_checkpoint(checkpoint_path, train_state, args)
-            save_policy(policy_path, train_state, args, env)
-
-        report(f"run {args.run_name}: disturber={args.disturber} hinf_loss={args.hinf_loss} "
-               f"num_envs={args.num_envs} rollout={args.rollout_length} devices={mesh.size} "
-               f"processes={jax.process_count()} -> {run_dir}", flush=True)
-        report(f"compiling the train step and running iteration {int(train_state.iteration) + 1}"
-               ": on a 2-core CPU about 1 min at 8 envs, 2.5 min at 512, 4.5 min at 4096; Ctrl-C "
-               "or SIGTERM stops at once until it is done", flush=True)
-        logger = Logger(args, run_dir, run_utils.is_main_process(), int(train_state.iteration))
-        try:
-            train_state, metrics, stopped = run_utils.train_loop(
-                step, train_state, iterations=args.iterations,
-                steps_per_iteration=args.num_envs * args.rollout_length, save=save, log=logger.log,
-                save_every=args.save_every, checkpoint_path=checkpoint_path, report=report,
-                cpu_command=CPU_COMMAND)
-        finally:
-            logger.close()
-        if not stopped:
-            report(f"done: {int(train_state.iteration)} iterations; checkpoint {checkpoint_path}, "
-                   f"policy {policy_path}; " + run_utils.next_steps(
-                       checkpoint_path, args.iterations, "--policy", policy_path), flush=True)
+    metrics = run_utils.run_training(
+        args, mesh, report, logger=Logger, cpu_command=CPU_COMMAND,
+        init=lambda: init_train_state(args, batched_env, networks, optimisers, mesh),
+        make_step=lambda sharding: make_train_step(args, batched_env, networks, optimisers,
+                                                   sharding),
+        save_policy=lambda path, train_state: save_policy(path, train_state, args, env))
     if metrics:
         report(f"last iteration: stood up {show(metrics['charts/stood_up'], '.2f')}, r_ori "
                f"{show(metrics['charts/r_ori'], '.3f')}, task reward "

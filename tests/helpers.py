@@ -154,42 +154,20 @@ def assert_resume_matches_an_uninterrupted_run(golden_name, resumed, run_uninter
     golden.assert_matches(golden_name, resumed)  # warns that this host has no record
 
 
-# The Aliengo script's names since issue 33 (its typed Batch, TrainState.lagrange_lambda,
-# ppo_update, standardise), next to the ones the biped script keeps until it follows.
-OLD_NAMES = {"returns": "return", "cost_returns": "cost_return", "lagrange_lambda": "lam",
-             "ppo_update": "update", "standardise": "normalise"}
-
-
-def name_in(owner, name: str) -> str:
-    """name where owner (a script or a train state) has it, else its name before issue 33."""
-    return name if hasattr(owner, name) else OLD_NAMES[name]
-
-
 def transition(script, **fields):
-    """script.Transition of fields; pi_old's log std, where the script's Transition holds it,
-    zeros like the action mean unless given."""
-    if "action_log_std" in script.Transition._fields:
-        fields.setdefault("action_log_std", jnp.zeros_like(jnp.asarray(fields["action_mean"])))
-    else:
-        fields.pop("action_log_std", None)
+    """script.Transition of fields, pi_old's log std zeros like the action mean unless given."""
+    fields.setdefault("action_log_std", jnp.zeros_like(jnp.asarray(fields["action_mean"])))
     return script.Transition(**fields)
 
 
 def make_batch(script, **fields):
-    """A batch of fields (named as Batch's) for script's losses: its Batch, a field not given
-    None, or, for a script without one, the dict it reads."""
+    """A batch of fields for script's losses: a training script's Batch (a field not given
+    None), or the attack's dict."""
     if hasattr(script, "Batch"):
         return script.Batch(**{**dict.fromkeys(script.Batch._fields), **fields})
-    return {OLD_NAMES.get(name, name): value for name, value in fields.items()}
+    return fields
 
 
 def field(batch, name: str):
-    """batch's field name, a Batch's or a dict batch's."""
-    return batch[OLD_NAMES.get(name, name)] if isinstance(batch, dict) else getattr(batch, name)
-
-
-def replaced(batch, **fields):
-    """batch with fields (named as Batch's) replaced, a Batch or a dict batch."""
-    if isinstance(batch, dict):
-        return {**batch, **{OLD_NAMES.get(name, name): value for name, value in fields.items()}}
-    return batch._replace(**fields)
+    """batch's field name, a training script's Batch's or the attack's dict's."""
+    return batch[name] if isinstance(batch, dict) else getattr(batch, name)

@@ -30,8 +30,7 @@ import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 import run_utils
 from envs.policy import MLPFile
-from tests.helpers import (DelayedPushEnv, field, gae_reference, make_batch, name_in, replaced,
-                           transition)
+from tests.helpers import DelayedPushEnv, gae_reference, transition
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAINING_SCRIPTS = pytest.mark.parametrize("script", [hp, hb], ids=["aliengo", "a1-biped"])
@@ -174,14 +173,14 @@ def test_a_fall_bootstraps_the_absorbing_maximum_cost_in_h_and_both_cost_targets
                                rtol=1e-5, atol=1e-5)
     assert float(h[2, 0]) == pytest.approx(
         eta * force_norm[2, 0] - cost[2, 0] + cost_value[2, 0] - worst, rel=1e-5)
-    h_n = np.asarray(field(batch, "h"))  # what the actor's gradient sees: h normalised
+    h_n = np.asarray(batch.h)  # what the actor's gradient sees: h standardised
     np.testing.assert_allclose(h_n, (h - h.mean()) / (h.std() + 1e-8), rtol=1e-4, atol=1e-5)
     assert h_n[2, 0] == h_n.min()  # the fall is the worst step
 
     # V_cost's targets: GAE with gamma_2 over C; the fall step's is C + gamma_2 worst
     expected = gae_reference(cost, cost_value, next_cost_value, done, 0.9, 0.8) + cost_value
-    np.testing.assert_allclose(field(batch, "cost_returns"), expected, rtol=1e-5, atol=1e-4)
-    assert float(field(batch, "cost_returns")[2, 0]) == pytest.approx(cost[2, 0] + 0.9 * worst)
+    np.testing.assert_allclose(batch.cost_returns, expected, rtol=1e-5, atol=1e-4)
+    assert float(batch.cost_returns[2, 0]) == pytest.approx(cost[2, 0] + 0.9 * worst)
 
     # the disturber's return (Eq. 8): GAE with gamma_2 over C - eta ||d||, V_cost its value
     raw = np.asarray(script.disturber_advantage(tr, eta, args))
@@ -189,7 +188,7 @@ def test_a_fall_bootstraps_the_absorbing_maximum_cost_in_h_and_both_cost_targets
     np.testing.assert_allclose(raw, expected, rtol=1e-5, atol=1e-4)
     assert raw[2, 0] == pytest.approx(
         cost[2, 0] - eta * force_norm[2, 0] + 0.9 * worst - cost_value[2, 0], rel=1e-5)
-    np.testing.assert_allclose(field(batch, "disturber_advantage"),
+    np.testing.assert_allclose(batch.disturber_advantage,
                                (expected - expected.mean()) / (expected.std() + 1e-8),
                                rtol=1e-4, atol=1e-4)
 
@@ -299,8 +298,7 @@ def test_the_hinf_term_prefers_the_action_that_does_not_fall(script):
             cost=jnp.full((1, B), 0.5), done=fell, force_norm=jnp.full((1, B), 0.3),
             disturber_sample=jnp.zeros((1, B, 3)), disturber_log_prob=zeros)
         batch, _, _ = script.training_batch(args, tr, 1.0)
-        batch = replaced(jax.tree.map(lambda x: x[0], batch),
-                         action_log_std=jnp.broadcast_to(log_std, mean.shape))
+        batch = jax.tree.map(lambda x: x[0], batch)
 
         def loss(actor_params):
             return script.actor_critic_loss({**params, "actor": actor_params}, batch, networks,
@@ -323,17 +321,16 @@ def reference_actor_critic_loss(params, batch, networks, stats, lam, args, worst
     """Eq. 12's actor objective and the value losses, written out independently of the script:
     -(L_PPO + lambda L_Hinf) + vf (V loss + V_cost loss) - ent H."""
     actor, critic, cost_critic = networks.actor, networks.critic, networks.cost_critic
-    obs_n = jnp.clip((field(batch, "obs") - stats[0].mean) / jnp.sqrt(stats[0].var + 1e-8),
-                     -10, 10)
-    priv_n = jnp.clip((field(batch, "privileged_obs") - stats[1].mean)
+    obs_n = jnp.clip((batch.obs - stats[0].mean) / jnp.sqrt(stats[0].var + 1e-8), -10, 10)
+    priv_n = jnp.clip((batch.privileged_obs - stats[1].mean)
                       / jnp.sqrt(stats[1].var + 1e-8), -10, 10)
     mean, log_std = actor.apply(params["actor"], obs_n)
     std = jnp.exp(log_std)
-    log_prob = jnp.sum(-0.5 * ((field(batch, "action") - mean) / std) ** 2 - log_std
+    log_prob = jnp.sum(-0.5 * ((batch.action - mean) / std) ** 2 - log_std
                        - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
-    ratio = jnp.exp(log_prob - field(batch, "log_prob"))
+    ratio = jnp.exp(log_prob - batch.log_prob)
     clipped = jnp.clip(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
-    advantage, h = field(batch, "advantage"), field(batch, "h")
+    advantage, h = batch.advantage, batch.h
     l_ppo = jnp.mean(jnp.minimum(ratio * advantage, clipped * advantage))
     l_hinf = jnp.mean(jnp.minimum(ratio * h, clipped * h))
 
@@ -343,9 +340,8 @@ def reference_actor_critic_loss(params, batch, networks, stats, lam, args, worst
 
     v = critic.apply(params["critic"], priv_n)
     v_cost = cost_critic.apply(params["cost_critic"], priv_n)  # in units of worst
-    losses = (value_loss(v, field(batch, "value"), field(batch, "returns"))
-              + value_loss(v_cost, field(batch, "cost_value") / worst,
-                           field(batch, "cost_returns") / worst))
+    losses = (value_loss(v, batch.value, batch.returns)
+              + value_loss(v_cost, batch.cost_value / worst, batch.cost_returns / worst))
     entropy = jnp.sum(log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e))
     return -(l_ppo + lam * l_hinf) + args.vf_coef * losses - args.ent_coef * entropy
 
@@ -363,9 +359,9 @@ def test_the_actor_critic_loss_and_its_gradient_match_the_formula(script):
               "critic": critic.init(k[1], jnp.zeros((1, 5))),
               "cost_critic": cost_critic.init(k[2], jnp.zeros((1, 5)))}
     worst = script.worst_cost_to_go(args)
-    batch = make_batch(
-        script, obs=jax.random.normal(k[3], (B, 6)),
-        privileged_obs=jax.random.normal(k[4], (B, 5)), action=jax.random.normal(k[5], (B, 2)),
+    batch = script.Batch(
+        obs=jax.random.normal(k[3], (B, 6)), privileged_obs=jax.random.normal(k[4], (B, 5)),
+        action=jax.random.normal(k[5], (B, 2)),
         log_prob=-2.0 + 0.5 * jax.random.normal(k[6], (B,)),  # ratios far from 1: clipping
         action_mean=jnp.zeros((B, 2)), action_log_std=jnp.zeros((B, 2)),
         value=jax.random.normal(k[7], (B,)), returns=jax.random.normal(k[8], (B,)),
@@ -387,7 +383,7 @@ def test_the_actor_critic_loss_and_its_gradient_match_the_formula(script):
                          jax.tree.leaves(jax.grad(reference)(params))):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
     # the H-infinity term reaches the actor: with no task advantage its gradient is not zero
-    no_task = replaced(batch, advantage=jnp.zeros(B))
+    no_task = batch._replace(advantage=jnp.zeros(B))
     actor_grad = jax.grad(lambda a: script.actor_critic_loss(
         {**params, "actor": a}, no_task, networks, stats, lam, args)[0])(params["actor"])
     assert float(jnp.abs(actor_grad["params"]["MLP_0"]["Dense_0"]["kernel"]).max()) > 1e-4
@@ -431,7 +427,7 @@ def test_train_step_takes_the_lambda_and_eta_steps_of_algorithm_1(script, monkey
     assert float(metrics["hinf/l_hinf"]) == pytest.approx(float(jnp.mean(h)), rel=1e-5)
     lam = min(max(2.0 - 0.3 * float(jnp.mean(h)), 0.0), toy.args.lambda_max)
     assert 0.0 < lam < toy.args.lambda_max  # not at a bound: the step itself is checked
-    assert float(getattr(ts, name_in(ts, "lagrange_lambda"))) == pytest.approx(lam, rel=1e-5)
+    assert float(ts.lagrange_lambda) == pytest.approx(lam, rel=1e-5)
     eta = 0.9 * 1.5 + 0.1 * float(jnp.sum(cost)) / float(jnp.sum(force_norm))
     assert float(ts.eta) == pytest.approx(eta, rel=1e-5)
     # --fixed-eta holds it (Eq. 7's "for a given eta"); lambda still steps
@@ -439,7 +435,7 @@ def test_train_step_takes_the_lambda_and_eta_steps_of_algorithm_1(script, monkey
                           alpha=0.3, lambda_init=2.0, eta=1.5, fixed_eta=True)
     ts, _ = train_step(toy)
     assert float(ts.eta) == 1.5
-    assert float(getattr(ts, name_in(ts, "lagrange_lambda"))) == pytest.approx(lam, rel=1e-5)
+    assert float(ts.lagrange_lambda) == pytest.approx(lam, rel=1e-5)
 
 
 @TRAINING_SCRIPTS
@@ -492,7 +488,7 @@ def test_a_nan_eta_or_lambda_stops_the_run(script):
                  hinf_loss=False)
     toy, step = toy_training(script, **plain)
     assert bool(step(toy.ts)[1]["finite"])
-    for name in ("eta", name_in(toy.ts, "lagrange_lambda")):
+    for name in ("eta", "lagrange_lambda"):
         toy, step = toy_training(script, **plain)
         ts, metrics = step(toy.ts.replace(**{name: jnp.float32(jnp.nan)}))
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(ts.params))

@@ -22,8 +22,7 @@ import hinf_ppo_a1_biped as hp_biped
 import hinf_ppo_aliengo as hp
 import run_utils
 from tests.golden import read_log
-from tests.helpers import (assert_resume_matches_an_uninterrupted_run, field, fresh_main,
-                           gae_reference, name_in)
+from tests.helpers import assert_resume_matches_an_uninterrupted_run, fresh_main, gae_reference
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -230,12 +229,12 @@ def test_actor_sees_the_gae_term_while_lambda_keeps_the_per_step_h(script):
         script.Args(disturber="curriculum", hinf_gae_lambda=0.0), tr, 2.0)
     batch_g, h_g, _ = script.training_batch(
         script.Args(disturber="curriculum", hinf_gae_lambda=0.95), tr, 2.0)
-    standardise = getattr(script, name_in(script, "standardise"))
     np.testing.assert_allclose(h_g, h_0)  # the dual step's raw h_t is unchanged
-    np.testing.assert_allclose(field(batch_0, "h"), standardise(h_0), rtol=1e-5, atol=1e-5)
-    expected = standardise(script.hinf_term_gae(2.0, tr, script.Args(hinf_gae_lambda=0.95)))
-    np.testing.assert_allclose(field(batch_g, "h"), expected, rtol=1e-5, atol=1e-5)
-    assert not np.allclose(field(batch_g, "h"), field(batch_0, "h"), atol=0.1)
+    np.testing.assert_allclose(batch_0.h, script.standardise(h_0), rtol=1e-5, atol=1e-5)
+    expected = script.standardise(script.hinf_term_gae(2.0, tr,
+                                                       script.Args(hinf_gae_lambda=0.95)))
+    np.testing.assert_allclose(batch_g.h, expected, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(batch_g.h, batch_0.h, atol=0.1)
 
 
 def test_the_aliengo_actor_sees_the_gae_term_by_default():
@@ -251,7 +250,7 @@ def test_the_aliengo_actor_sees_the_gae_term_by_default():
     batch_biped, h_biped, _ = hp_biped.training_batch(
         hp_biped.Args(disturber="curriculum"), tr._replace(
             obs=zeros, privileged_obs=zeros), 2.0)
-    np.testing.assert_allclose(batch_biped["h"], hp_biped.normalise(h_biped), rtol=1e-5,
+    np.testing.assert_allclose(batch_biped.h, hp_biped.standardise(h_biped), rtol=1e-5,
                                atol=1e-5)
 
 

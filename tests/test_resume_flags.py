@@ -50,23 +50,23 @@ def test_resume_alone_keeps_the_checkpoints_flags_and_a_given_flag_replaces_them
     assert to_default.iterations == defaults.iterations != 7
 
 
-def test_a_checkpoint_keeps_the_name_lam_for_lambda(tmp_path):
+@pytest.mark.parametrize("module_name", SCRIPTS[:2])  # the training scripts
+def test_a_checkpoint_keeps_the_name_lam_for_lambda(tmp_path, module_name):
     """TrainState.lam became lagrange_lambda (issue 33); checkpoint files keep ".lam"
     (run_utils.CHECKPOINT_KEYS), so a file written before the rename resumes, and one written
     after it is the same format."""
     import jax.numpy as jnp
 
-    import hinf_ppo_aliengo as hp
-
-    stats = hp.RunningStats.create(2)
-    state = hp.TrainState(
+    script = importlib.import_module(module_name)
+    stats = script.RunningStats.create(2)
+    per_env = {field: jnp.zeros(2) for field in script.PER_ENV_FIELDS if field != "env_state"}
+    state = script.TrainState(
         params={"actor": {"w": jnp.ones(2)}}, opt_state=(), disturber_params={},
         disturber_opt_state=(), obs_stats=stats, privileged_stats=stats, eta=jnp.float32(1.5),
         lagrange_lambda=jnp.float32(2.5), learning_rate=jnp.float32(1e-3), env_state={},
-        episode_return=jnp.zeros(2), episode_length=jnp.zeros(2), iteration=jnp.int32(3),
-        rng=jnp.zeros(2, jnp.uint32))
+        iteration=jnp.int32(3), rng=jnp.zeros(2, jnp.uint32), **per_env)
     new = str(tmp_path / "new.npz")
-    run_utils.save_checkpoint(new, state, hp.Args())
+    run_utils.save_checkpoint(new, state, script.Args())
     with np.load(new, allow_pickle=False) as data:
         names = set(data.files)
         assert ".lam" in names and ".lagrange_lambda" not in names

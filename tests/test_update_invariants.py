@@ -1,7 +1,7 @@
 """Invariants of the training scripts' update that a refactor can break silently (before these
 tests only the golden records, skipped on hosts without one, caught them):
 
-- each network's gradient is clipped on its own inside `update`: the actor's step does not
+- each network's gradient is clipped on its own inside `ppo_update`: the actor's step does not
   follow the critics' errors;
 - --cost-critic-learning-rate gives V_cost its own fixed Adam step;
 - the observation normalisers are updated after the update, so that the update normalises
@@ -22,7 +22,7 @@ import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 import run_utils
-from tests.helpers import DelayedPushEnv, field, gae_reference, name_in, replaced, transition
+from tests.helpers import DelayedPushEnv, gae_reference, transition
 from tests.test_adversarial_game import plain_actor, toy_attack, toy_training
 from tests.test_hinf_ppo import walk_make_training
 
@@ -72,17 +72,15 @@ def largest_step(before, after):
 
 @TRAINING_SCRIPTS
 def test_the_actors_update_does_not_depend_on_the_critics_gradient_size(script):
-    """update clips each network's gradient on its own (clip_each_network). With one global
+    """ppo_update clips each network's gradient on its own (clip_each_network). With one global
     clip, V's and V_cost's gradients (V_cost's was 220 against the actor's 1.6 at
     initialisation) would scale the actor's. Adam divides out a constant scale except through
     its eps, so the critics' targets are made absurd here (gradient norms ~1e8): a global clip
     then shrinks the actor's gradient below eps and its step with it."""
     args, _, networks, optimisers, ts = walk_state(script, variant="ours")
     batch, _, _ = script.training_batch(args, synthetic_transitions(script), ts.eta)
-    loud = replaced(batch, returns=field(batch, "returns") + 1e8,
-                    cost_returns=field(batch, "cost_returns") + 1e10)
-    update = getattr(script, name_in(script, "ppo_update"))
-    run = jax.jit(lambda batch: update(args, networks, optimisers, ts, batch))
+    loud = batch._replace(returns=batch.returns + 1e8, cost_returns=batch.cost_returns + 1e10)
+    run = jax.jit(lambda batch: script.ppo_update(args, networks, optimisers, ts, batch))
     (quiet_ts, quiet), (loud_ts, louder) = run(batch), run(loud)
     for name in ("critic", "cost_critic"):
         assert float(louder[f"grad_norm_{name}"]) > 1e6 * float(quiet[f"grad_norm_{name}"])
@@ -108,8 +106,7 @@ def test_v_cost_steps_at_its_own_fixed_rate_when_given_one(script, cost_rate):
         script, variant="ours", learning_rate=1e-5, desired_kl=0.0, update_epochs=1,
         num_minibatches=1, cost_critic_learning_rate=cost_rate)
     batch, _, _ = script.training_batch(args, synthetic_transitions(script), ts.eta)
-    update = getattr(script, name_in(script, "ppo_update"))
-    new_ts, _ = jax.jit(lambda ts: update(args, networks, optimisers, ts, batch))(ts)
+    new_ts, _ = jax.jit(lambda ts: script.ppo_update(args, networks, optimisers, ts, batch))(ts)
     for name in ("actor", "critic"):
         assert largest_step(ts.params[name], new_ts.params[name]) == pytest.approx(1e-5, rel=0.02)
     assert largest_step(ts.params["cost_critic"], new_ts.params["cost_critic"]) == pytest.approx(
@@ -132,21 +129,20 @@ def test_the_update_normalises_with_the_statistics_the_rollout_used(script, monk
     args, batched, networks, optimisers, ts = (toy.args, toy.batched, toy.networks,
                                                toy.optimisers, toy.ts)
     seen = {}
-    name = name_in(script, "ppo_update")
-    real_update = getattr(script, name)
+    real_update = script.ppo_update
 
     def recording_update(args, networks, optimisers, train_state, batch):
         seen.update(stats=(train_state.obs_stats, train_state.privileged_stats), batch=batch)
         return real_update(args, networks, optimisers, train_state, batch)
 
-    monkeypatch.setattr(script, name, recording_update)
+    monkeypatch.setattr(script, "ppo_update", recording_update)
 
     def train_step(ts):  # with what the update saw, traced in the same jit
         new_ts, metrics = script.train_step(args, batched, networks, optimisers, ts)
         return new_ts, metrics, seen["stats"], seen["batch"]
 
     new_ts, metrics, seen["stats"], seen["batch"] = jax.jit(train_step)(ts)
-    obs, privileged_obs = field(seen["batch"], "obs"), field(seen["batch"], "privileged_obs")
+    obs, privileged_obs = seen["batch"].obs, seen["batch"].privileged_obs
     for seen_stats, rollout_stats, new_stats, x in (
             (seen["stats"][0], ts.obs_stats, new_ts.obs_stats, obs),
             (seen["stats"][1], ts.privileged_stats, new_ts.privileged_stats, privileged_obs)):
@@ -160,7 +156,7 @@ def test_the_update_normalises_with_the_statistics_the_rollout_used(script, monk
     assert float(metrics["losses/clip_fraction"]) == 0.0
     batch = seen["batch"]
     assert float(metrics["losses/value_loss"]) == pytest.approx(
-        float(jnp.mean(jnp.square(field(batch, "value") - field(batch, "returns")))), rel=1e-4)
+        float(jnp.mean(jnp.square(batch.value - batch.returns))), rel=1e-4)
 
 
 # ------------------------------------------------------------------------------- diagnostics
