@@ -159,8 +159,9 @@ class Args:
     cancels; 0: the paper's one-step h_t; lambda's step always uses h_t (docs/paper-readings.md,
     6)"""
     cost_gamma: float = 0.99  # gamma_2 of the paper: discount of the cost (V_cost, Eq. 8)
-    cost_critic_learning_rate: Optional[float] = None
-    """V_cost's own fixed Adam step size; None: the actor's KL-adapted rate, as V has"""
+    cost_critic_learning_rate: Optional[float] = 1e-3
+    """V_cost's own fixed Adam step size, so its early error shrinks fast; None: the actor's
+    KL-adapted rate, as V has (docs/paper-readings.md, 6)"""
     disturber_learning_rate: float = 1e-3  # learning rate of the disturber
     disturber_init_std: float = 0.2  # initial std of the disturber, in units of max force
     disturber_ent_coef: float = 0.0  # entropy bonus of the disturber
