@@ -41,7 +41,7 @@ CANDIDATES = {
     "ours, V_cost at a fixed 1e-3 (--cost-critic-learning-rate 1e-3)": {
         1: f"{HERE}/logs/costlr1e-3_s1", 2: f"{HERE}/logs/costlr1e-3_s2"},
     "ours, GAE form and V_cost at a fixed 1e-3": {
-        1: f"{HERE}/logs/gae095_costlr1e-3_s1", 2: f"{HERE}/logs/gae095_costlr1e-3_s2"},
+        1: f"{CPU}/hinf_gae_costlr", 2: f"{HERE}/logs/gae095_costlr1e-3_s2"},
     "ours-no-hinf": {1: f"{CPU}/policies/aliengo_ours-no-hinf"},
     "baseline": {1: f"{CPU}/policies/aliengo_baseline",
                  2: f"{CPU}/policies/aliengo_baseline_seed2"},
