@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gzip
 import importlib
 import json
 import os
@@ -373,11 +374,14 @@ TRAINING_MAX_FORCE_N = 100.0  # the Aliengo script's --max-force: the unit of ||
 
 
 def final_eta(policy: str) -> Optional[float]:
-    """The eta a policy's run ended training with (the last record of its metrics.jsonl)."""
+    """The eta a policy's run ended training with (the last record of its metrics.jsonl, or of
+    the metrics.jsonl.gz a committed run keeps)."""
     path = os.path.join(REPO, os.path.dirname(policy), "metrics.jsonl")
     if not os.path.isfile(path):
-        return None
-    with open(path) as f:
+        path += ".gz"
+        if not os.path.isfile(path):
+            return None
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         lines = [line for line in f if line.strip()]
     if not lines:
         return None

@@ -39,3 +39,19 @@ def test_a_resumed_runs_repeated_iterations_count_once_as_the_resumed_run_logged
     assert [r["charts/task_reward"] for r in log] == [1.0, 2.0, 30.0, 40.0]
     rows = summarise_runs.block_means(log, ("charts/task_reward",), 2)
     assert [(r[0], r[3]) for r in rows] == [("1-2", [1.5]), ("3-4", [35.0])]
+
+
+def test_a_committed_runs_gzipped_log_reads_as_its_plain_log(tmp_path):
+    """docs/ keeps logs as metrics.jsonl.gz: the same records, the same block means."""
+    import gzip
+    records = [{"iteration": i, "env_steps": 10 * i, "charts/task_reward": float(i)}
+               for i in (1, 2, 3, 4)]
+    text = "".join(json.dumps(r) + "\n" for r in records)
+    plain, packed = tmp_path / "plain", tmp_path / "packed"
+    plain.mkdir(), packed.mkdir()
+    (plain / "metrics.jsonl").write_text(text)
+    with gzip.open(packed / "metrics.jsonl.gz", "wt") as f:
+        f.write(text)
+    assert summarise_runs.read_log(str(packed)) == summarise_runs.read_log(str(plain)) == records
+    assert summarise_runs.block_means(summarise_runs.read_log(str(packed)),
+                                      ("charts/task_reward",), 2)[1][3] == [3.5]

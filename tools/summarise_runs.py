@@ -1,5 +1,6 @@
 """Markdown tables of training or attack runs, per block of iterations, from their
-runs/NAME/metrics.jsonl: the mean of each metric over each block (missing values skipped).
+runs/NAME/metrics.jsonl (or the metrics.jsonl.gz a committed run keeps): the mean of each metric
+over each block (missing values skipped).
 
     python tools/summarise_runs.py runs/ours_s1 runs/baseline_s1 --block 50 \\
         --keys charts/task_reward charts/episode_length_s hinf/force_N --plot curves.png \\
@@ -19,6 +20,7 @@ up under both names.
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import os
 import sys
@@ -64,15 +66,23 @@ def value_of(record: dict, key: str):
     return record.get(key, record.get(old_name(key)))
 
 
+def log_path(run: str) -> Optional[str]:
+    """The run's metrics.jsonl, or its gzipped copy, or None."""
+    for name in ("metrics.jsonl", "metrics.jsonl.gz"):
+        if os.path.isfile(os.path.join(run, name)):
+            return os.path.join(run, name)
+    return None
+
+
 def read_log(run: str) -> list[dict]:
     """The run's records in iteration order, one per iteration. A run stopped after its last
     checkpoint and resumed logs the iterations after that checkpoint twice (the appended
     lines are the resumed run's); the later record of an iteration is the one that led to
     the final policy, so it is kept."""
-    path = os.path.join(run, "metrics.jsonl")
-    if not os.path.isfile(path):
-        raise SystemExit(f"error: {path}: no such file")
-    with open(path) as f:
+    path = log_path(run)
+    if path is None:
+        raise SystemExit(f"error: {os.path.join(run, 'metrics.jsonl')}: no such file")
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         records = [json.loads(line) for line in f]
     by_iteration = {record["iteration"]: record for record in records}  # the later wins
     return [by_iteration[i] for i in sorted(by_iteration)]
@@ -164,7 +174,8 @@ def git(*command: str) -> str:
 
 def footer_text(args: Args) -> str:
     """Smoothing, the data's last commit (or that it is not committed) and the drawing commit."""
-    logs = [os.path.abspath(os.path.join(run, "metrics.jsonl")) for run in args.runs]
+    logs = [os.path.abspath(log_path(run) or os.path.join(run, "metrics.jsonl"))
+            for run in args.runs]
     data = git("log", "-1", "--format=%h %cs", "--", *logs)
     head = git("log", "-1", "--format=%h %cs")
     if head and git("status", "--porcelain", "--", os.path.abspath(__file__)):
