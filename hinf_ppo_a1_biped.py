@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 from typing import NamedTuple, Optional, Sequence
 
@@ -47,7 +46,7 @@ from flax import struct
 import run_utils
 from envs import A1BipedConfig, A1BipedEnv, a1_biped, disturbance, legged
 from envs.a1_biped import R_TASK_MAX, REWARD_SCALES
-from envs.policy import observation_layout
+from envs.policy import RunningStats
 from run_utils import UserError, check_bounds, show
 
 # === Args ====================================================================================
@@ -67,17 +66,15 @@ class Args:
     # --- experiment
     exp_name: str = "hinf_ppo_a1_biped"  # name of this experiment (the first part of the run name)
     seed: int = 1  # seed of the whole run: networks, environments, disturbances
-    run_name: Optional[str] = None
-    """folder under runs/ for the run's files; default {exp_name}__{variant}__{seed}__{time}"""
+    run_name: Optional[str] = None  # runs/ folder; default {exp_name}__{variant}__{seed}__{time}
     track: bool = False  # log to Weights & Biases (needs network and an API key)
     wandb_project_name: str = "hinf-loco"  # the wandb project
     wandb_entity: Optional[str] = None  # the wandb entity (team or user)
     log_every: int = 1  # print one progress line every this many iterations
     save_every: int = 100  # write a checkpoint every this many iterations (and always at the end)
     resume: Optional[str] = None
-    """checkpoint (.npz) to continue from, in its own folder, with its run's flags: a flag not
-    given keeps the checkpoint's value; only --iterations and the logging, saving and device
-    flags may be given another"""
+    """checkpoint (.npz) to continue from, in its folder, with its run's flags; only --iterations
+    and the logging, saving and device flags may change"""
     start_over: bool = False
     """start a new run in runs/{run_name} although an earlier run is there, whose folder is moved
     aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
@@ -85,18 +82,13 @@ class Args:
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
     num_envs: int = 4096  # parallel environments (the paper: 4096)
     episode_length_s: float = 20.0  # episode time-out, s
-    impl: str = "jax"
-    """MJX implementation: jax | warp (MuJoCo Warp, for NVIDIA GPUs; needs pip install -r
-    requirements-warp.txt)"""
+    impl: str = "jax"  # MJX implementation: jax | warp (NVIDIA GPUs; requirements-warp.txt)
 
     # --- devices (data parallel: the environments split over devices, parameters replicated)
     num_devices: int = 0  # devices to split the environments over; 0 = all, of every process
-    coordinator_address: Optional[str] = None
-    """multi-host: host:port of process 0, for jax.distributed (or $JAX_COORDINATOR_ADDRESS)"""
-    num_processes: Optional[int] = None
-    """multi-host: number of processes, one per host (or $JAX_NUM_PROCESSES)"""
-    process_id: Optional[int] = None
-    """multi-host: this process's index, 0 on the coordinator (or $JAX_PROCESS_ID)"""
+    coordinator_address: Optional[str] = None  # multi-host: process 0's host:port ($JAX_...)
+    num_processes: Optional[int] = None  # multi-host: processes, one per host ($JAX_NUM_PROCESSES)
+    process_id: Optional[int] = None  # multi-host: this process's index, 0 the coordinator's
 
     # --- PPO (the lab's locomotion defaults)
     rollout_length: int = 100  # control steps per environment per iteration (the paper: 100)
@@ -128,9 +120,7 @@ class Args:
     force_curriculum_iterations: Optional[int] = None
     """--disturber curriculum: iterations over which the bound grows to --max-force; default
     --iterations at the run's start (kept on --resume)"""
-    eta: float = 1.0
-    """initial eta, cost per unit of ||d|| = force / max force (docs/design.md, "Units of C and
-    ||d||")"""
+    eta: float = 1.0  # initial eta, cost per unit ||d|| = force / max force (docs/design.md)
     fixed_eta: bool = False  # hold eta at --eta (Eq. 7's problem "for a given eta")
     lambda_init: float = 1.0  # initial Lagrange multiplier lambda of the H-infinity constraint
     lambda_max: float = 10.0  # upper bound of lambda: dual descent keeps it in [0, lambda_max]
@@ -274,33 +264,6 @@ def gaussian_kl(mean_old, log_std_old, mean, log_std):
                    - 0.5, axis=-1)
 
 
-@struct.dataclass
-class RunningStats:
-    """Observation normalisation with running statistics (Chan et al.'s parallel update)."""
-
-    mean: jnp.ndarray
-    var: jnp.ndarray
-    count: jnp.ndarray
-
-    @classmethod
-    def create(cls, size):
-        return cls(jnp.zeros(size), jnp.ones(size), jnp.float32(1e-4))
-
-    def update(self, x):
-        """x (..., size): merge a batch into the statistics."""
-        x = x.reshape(-1, x.shape[-1])
-        n = x.shape[0]
-        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
-        total = self.count + n
-        delta = batch_mean - self.mean
-        mean = self.mean + delta * n / total
-        m2 = self.var * self.count + batch_var * n + jnp.square(delta) * self.count * n / total
-        return RunningStats(mean, m2 / total, total)
-
-    def normalise(self, x):
-        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
-
-
 # === Algorithm 1, "roll out pi_old and d_old": the rollout =====================================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
@@ -392,10 +355,9 @@ def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, it
 
 
 def bootstrap_values(final_value, final_cost_value, fell, cost_value_after_fall):
-    """(V(s_t+1), V_cost(s_t+1)) each step bootstraps from. A fall is an absorbing state of
-    maximum cost (V = 0, V_cost = C_max / (1 - gamma_2)), so that falling is the worst outcome
-    for the policy and the best for the disturber (docs/design.md, "Making the adversarial game
-    work", 2). Otherwise the critics' values of the step's own successor."""
+    """(V(s_t+1), V_cost(s_t+1)) each step bootstraps from: its successor's, but a fall is an
+    absorbing state of maximum cost (V = 0, V_cost = C_max / (1 - gamma_2)), the policy's worst
+    outcome and the disturber's best (docs/design.md, "Making the adversarial game work", 2)."""
     return (final_value * (1.0 - fell),
             jnp.where(fell > 0, cost_value_after_fall, final_cost_value))
 
@@ -516,10 +478,9 @@ def hinf_term_gae(eta, transitions: Transition, args: Args):
 
 
 def disturber_advantage(transitions: Transition, eta, args: Args):
-    """The disturber's advantage for Eq. 8, maximise E[sum_t gamma_2^t (C_t - eta ||d_t||)]:
-    GAE with gamma_2 over C_t - eta ||d_t||, V_cost its value function; not Eq. 10's one-step
-    C_t - eta ||d_t||, as a push's cost arrives over many steps (docs/design.md, "Making the
-    adversarial game work", 1)."""
+    """Eq. 8's advantage, max E[sum_t gamma_2^t (C_t - eta ||d_t||)]: GAE with gamma_2 and V_cost,
+    not Eq. 10's one-step C_t - eta ||d_t||, as a push's cost arrives over many steps
+    (docs/design.md, "Making the adversarial game work", 1)."""
     advantage, _ = gae(transitions.cost - eta * transitions.force_norm, transitions.cost_value,
                        transitions.next_cost_value, transitions.done, args.cost_gamma,
                        args.gae_lambda)
@@ -663,9 +624,9 @@ def clip_grad_norm(grads, max_norm: float):
 
 
 def clip_each_network(grads: dict, max_norm: float):
-    """Each network's gradient (each top-level entry) clipped to max_norm on its own, so that
-    the critics' errors do not scale the actor's step (docs/design.md, "Making the adversarial
-    game work", 3). Returns (clipped gradients, {name: norm before clipping})."""
+    """Each network's gradient clipped on its own, so that the critics' errors do not scale the
+    actor's step (docs/design.md, "Making the adversarial game work", 3). Returns (the clipped
+    gradients, {network: its norm before})."""
     clipped = {name: clip_grad_norm(g, max_norm) for name, g in grads.items()}
     return ({name: g for name, (g, _) in clipped.items()},
             {name: norm for name, (_, norm) in clipped.items()})
@@ -791,10 +752,8 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
 
 # === Logging ===================================================================================
 def push_and_noise(disturber_sample, log_std, max_force):
-    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
-    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
-    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
-    does")."""
+    """(deliberate push, exploration noise), N: the RMS norm of the disturber's mean force (from
+    E||sample||^2 = ||mean||^2 + sum sigma^2, the clip ignored) and its std (docs/design.md)."""
     sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
     mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
     return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
@@ -834,12 +793,9 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
     reward_terms = {name: jnp.mean(value) for name, value in ends.reward_terms.items()}
     metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf,
                                         "reward_terms": reward_terms})
-    finite = jnp.array(True)
-    for leaf in jax.tree.leaves((train_state.params, train_state.disturber_params,
-                                 train_state.eta, train_state.lagrange_lambda,
-                                 losses["value_loss"], losses.get("cost_value_loss", 0.0))):
-        finite &= jnp.all(jnp.isfinite(leaf))
-    metrics["finite"] = finite
+    metrics["finite"] = run_utils.all_finite((
+        train_state.params, train_state.disturber_params, train_state.eta,
+        train_state.lagrange_lambda, losses["value_loss"], losses.get("cost_value_loss", 0.0)))
     return metrics
 
 
@@ -923,16 +879,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv)
     """Policy-only file for evaluation and export (run_utils.write_policy): the actor and what
     a user needs to run it (JSON in "__meta__")."""
     actor, obs_stats = run_utils.to_host((train_state.params["actor"], train_state.obs_stats))
-    meta = {
-        "script": os.path.basename(__file__), "robot": "a1_biped",
-        "iteration": int(train_state.iteration),
-        "actor_hidden": list(args.actor_hidden), "activation": "elu",
-        "obs_size": int(env.observation_size["state"][0]), "action_size": env.action_size,
-        "history_length": env.config.history_length, "action_scale": env.config.action_scale,
-        "layout": observation_layout("a1_biped", env.config.history_length),
-        "control_dt": env.dt, "normaliser_clip": 10.0,
-        "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
-    }
+    meta = run_utils.policy_meta(__file__, "a1_biped", int(train_state.iteration), args, env)
     run_utils.write_policy(path, {"actor": actor}, obs_stats, meta)
 
 
@@ -941,8 +888,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: A1BipedEnv)
 # and its mean and log std, force, scalars), for run_utils.check_memory's lower bound
 ROLLOUT_FLOATS = (A1BipedConfig().history_length * legged.PROPRIO_SIZE
                   + sum(size for _, size in a1_biped.PRIVILEGED_LAYOUT) + 3 * 12 + 3 + 8)
-# What --resume may change: how long the run goes on and where it runs; the rest is the
-# checkpoint's (run_utils.resumed_args refuses a different value).
+# what --resume may change; run_utils.resumed_args refuses another value of the rest
 RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_processes",
                      "process_id", "log_every", "save_every", "track")
 # the CPU recipe (README.md), which a run on a machine without a GPU is pointed to

@@ -578,6 +578,31 @@ def write_policy(path: str, networks: dict, obs_stats, meta: dict):
     write_npz(path, arrays, meta)
 
 
+def policy_meta(script_file: str, robot: str, iteration: int, args, env) -> dict:
+    """What every policy file's "__meta__" says, so a reader runs the actor without the script
+    (envs/policy.py): its sizes, observation layout, action scale, control step and variant."""
+    from envs.policy import NORMALISER_CLIP, observation_layout
+    return {
+        "script": os.path.basename(script_file), "robot": robot, "iteration": iteration,
+        "actor_hidden": list(args.actor_hidden), "activation": "elu",
+        "obs_size": int(env.observation_size["state"][0]), "action_size": env.action_size,
+        "history_length": env.config.history_length, "action_scale": env.config.action_scale,
+        "layout": observation_layout(robot, env.config.history_length),
+        "control_dt": env.dt, "normaliser_clip": NORMALISER_CLIP,
+        "variant": args.variant, "disturber": args.disturber, "hinf_loss": args.hinf_loss,
+    }
+
+
+def all_finite(tree):
+    """A scalar bool: no leaf of tree holds a NaN or an inf (the training loop's stop)."""
+    import jax
+    import jax.numpy as jnp
+    finite = jnp.array(True)
+    for leaf in jax.tree.leaves(tree):
+        finite &= jnp.all(jnp.isfinite(leaf))
+    return finite
+
+
 ARGS_MAX_BYTES = 1 << 20  # the JSON of a run's arguments, a few kB
 
 

@@ -104,6 +104,13 @@ def privileged_slice(name: str) -> slice:
     return legged.privileged_slice(PRIVILEGED_LAYOUT, name)
 
 
+def velocity_error(privileged_obs):
+    """(...,) |v_xy - v_cmd_xy|, m/s, base frame, from the noise-free frame and true velocity."""
+    v_xy = privileged_obs[..., privileged_slice("lin_vel")][..., :2] / OBS_SCALES["lin_vel"]
+    command_xy = privileged_obs[..., :2] / legged.COMMAND_SCALE[:2]
+    return jnp.linalg.norm(v_xy - command_xy, axis=-1)
+
+
 @dataclasses.dataclass(frozen=True)
 class AliengoConfig:
     """Everything that changes what the env simulates. Validated on construction."""

@@ -23,6 +23,16 @@ COMMAND_SCALE = np.array([2.0, 2.0, 0.25], np.float32)
 NOISE = {"ang_vel": 0.2, "gravity": 0.05, "joint_pos": 0.01, "joint_vel": 1.5}
 PROPRIO_SIZE = 3 + 3 + 3 + 12 + 12 + 12  # command, ang vel, gravity, q - q0, qdot, last action
 
+
+
+def command_mask(obs_size: int) -> np.ndarray:
+    """(obs_size,) 1, and 0 at the command entries (the first 3) of every stacked frame."""
+    mask = np.ones(obs_size, np.float32)
+    for start in range(0, obs_size, PROPRIO_SIZE):
+        mask[start:start + 3] = 0.0
+    return mask
+
+
 BOX_CORNER_SIGNS = np.array(
     [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32
 )  # (8, 3)

@@ -22,13 +22,43 @@ import zipfile
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
-NORMALISER_CLIP = 10.0  # the scripts' RunningStats.normalise clip
+NORMALISER_CLIP = 10.0  # RunningStats.normalise clips the standardised observation to +-this
 # np.savez stores entries uncompressed: an entry's bytes are within the file's size. Up to this
 # factor leaves room for a file compressed elsewhere (np.savez_compressed).
 MAX_EXPANSION = 16
 ACTIONS = {"aliengo": 12, "a1_biped": 12}  # joint targets of each robot's policy
 _DENSE = re.compile(r"\['Dense_(\d+)'\]\['(kernel|bias)'\]$")
+
+
+@struct.dataclass
+class RunningStats:
+    """The training scripts' observation normaliser, running statistics merged by Chan et al.'s
+    parallel update; policy and attacker files carry its mean and var (MLPFile.normalise)."""
+
+    mean: jnp.ndarray
+    var: jnp.ndarray
+    count: jnp.ndarray
+
+    @classmethod
+    def create(cls, size):
+        return cls(jnp.zeros(size), jnp.ones(size), jnp.float32(1e-4))
+
+    def update(self, x):
+        """x (..., size): merge a batch into the statistics."""
+        x = x.reshape(-1, x.shape[-1])
+        n = x.shape[0]
+        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + jnp.square(delta) * self.count * n / total
+        return RunningStats(mean, m2 / total, total)
+
+    def normalise(self, x):
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -NORMALISER_CLIP,
+                        NORMALISER_CLIP)
 
 
 class PolicyFileError(Exception):

@@ -517,7 +517,8 @@ def test_velocity_error_is_the_planar_speed_error_in_m_per_s():
     privileged[:, aliengo.privileged_slice("lin_vel")] = (
         np.array([1.3, 0.4, 0.1]) * legged.OBS_SCALES["lin_vel"])
     privileged[1, aliengo.privileged_slice("lin_vel")] = 0.0  # standing still: 1.0 m/s short
-    np.testing.assert_allclose(hp.velocity_error(jnp.asarray(privileged)), [0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(aliengo.velocity_error(jnp.asarray(privileged)), [0.5, 1.0],
+                               rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------- action noise

@@ -17,7 +17,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(HERE)), "tools"))
 import jax, jax.numpy as jnp, numpy as np, optax
-from envs import AliengoConfig, AliengoEnv
+from envs import AliengoConfig, AliengoEnv, legged
 from envs.policy import load_policy
 from estimator_check import trajectories
 import hinf_ppo_aliengo as hp
@@ -35,7 +35,7 @@ fixed = AliengoEnv(AliengoConfig(terrain="flat", fixed_command=(1.0, 0.0, 0.0)))
 x, v, keep = collect(rand, 256, 500, 0)
 xt, vt, kt = collect(fixed, 32, 500, 1)
 train = slice(0, 192); test = slice(192, 256)
-mask = hp.command_mask(x.shape[-1])
+mask = legged.command_mask(x.shape[-1])
 
 def fit(use_mask):
     m = mask if use_mask else np.ones_like(mask)
