@@ -41,13 +41,10 @@ from flax import struct
 import run_utils
 from envs import (A1BipedConfig, A1BipedEnv, AliengoConfig, AliengoEnv, a1_biped, aliengo,
                   disturbance, legged, terrain)
-from envs.policy import MLPFile, PolicyFileError, load_policy, save_attacker
+from envs.policy import MLPFile, PolicyFileError, RunningStats, load_policy, save_attacker
 from run_utils import UserError, check_bounds
 
-# ---------------------------------------------------------------------------------------------
-# Args
-# ---------------------------------------------------------------------------------------------
-
+# === Args =====================================================================================
 DEFAULT_MAX_FORCE = {"aliengo": 100.0, "a1_biped": 50.0}  # N, each task's training bound
 # Section 5.1: "We command the robot to move forward with a velocity of 1.0 m/s."
 ALIENGO_COMMAND = (1.0, 0.0, 0.0)
@@ -205,11 +202,7 @@ def resolve_for_robot(args: Args, robot: str) -> Args:
     return args
 
 
-# ---------------------------------------------------------------------------------------------
-# The frozen policy and the environment
-# ---------------------------------------------------------------------------------------------
-
-
+# === The frozen policy and the environment: batching, auto-reset, the disturbance field =======
 def read_policy(path: str) -> MLPFile:
     try:
         return load_policy(path)
@@ -262,46 +255,37 @@ def policy_action(policy: MLPFile, arrays: dict, obs):
 
 
 def tree_where(mask, on_true, on_false):
-    """Per-environment select between two batched pytrees; mask (num_envs,)."""
+    """Per-environment select between two batched pytrees; mask (num_envs,). Leaves without
+    the env axis (MuJoCo Warp's shared contact buffer, empty arrays) are on_false's."""
     def select(a, b):
+        if a.ndim == 0 or a.shape[0] != mask.shape[0]:
+            return b
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
     return jax.tree.map(select, on_true, on_false)
 
 
 class BatchedEnv:
-    """num_envs copies of the env stepped together, each reset when its episode ends.
-
-    As in the training scripts: a pool of fresh reset states is drawn once per rollout and
-    swapped in where an episode ends; on the Aliengo's terrain curriculum the pool has one draw
-    per level the episode can earn (AliengoEnv.reset_pool and restart_states). The biped has
-    flat ground only.
-    """
+    """num_envs copies of the env stepped together. As in the training scripts, the rollout
+    restarts an ended episode from a pool of reset states drawn once per rollout (reset_pool,
+    restart_states; on the Aliengo's terrain curriculum one draw per level the episode can
+    earn), as a reset of every env at every step would cost a physics step (docs/design.md,
+    "Resets")."""
 
     def __init__(self, env, num_envs: int):
         self.env = env
         self.num_envs = num_envs
-        self.curriculum = isinstance(env, AliengoEnv) and env.curriculum
 
     def reset(self, rng):
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
-    def step(self, state, action, force, pool):
-        """Returns (state to continue from, the stepped state before any reset).
-
-        force: (num_envs, 3) N, world frame; the env clips its norm to its max_force.
-        """
+    def step(self, state, action, force):
+        """The stepped state, before any reset. force: (num_envs, 3) N, world frame; the env
+        clips its norm to its max_force."""
         state = state.replace(info={**state.info, "disturbance": force})
-        stepped = jax.vmap(self.env.step)(state, action)
-        restart = self.env.restart_states(stepped, pool)
-        return tree_where(stepped.done > 0, restart, stepped), stepped
+        return jax.vmap(self.env.step)(state, action)
 
 
-# ---------------------------------------------------------------------------------------------
-# Networks: the disturber d (a Gaussian over a 3-D force in units of max force) and its value
-# function
-# ---------------------------------------------------------------------------------------------
-
-
+# === Networks: the disturber d (a Gaussian over a 3-D force in units of max force), its V =====
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
@@ -341,6 +325,23 @@ class ValueFunction(nn.Module):
         return MLP(self.hidden, 1)(obs)[..., 0]
 
 
+class Networks(NamedTuple):
+    disturber: GaussianPolicy  # d(s), a force in units of max force
+    critic: ValueFunction  # its value function, in units of worst_cost_to_go
+
+
+def make_networks(args: Args) -> Networks:
+    """The disturber and its value function, both of --hidden."""
+    return Networks(disturber=GaussianPolicy(args.hidden, 3, args.disturber_init_std),
+                    critic=ValueFunction(args.hidden))
+
+
+def make_optimisers(args: Args):
+    """Adam for the disturber and for its value function, each at its own fixed rate (the
+    attack has no actor, so no KL schedule)."""
+    return optax.adam(args.disturber_learning_rate), optax.adam(args.critic_learning_rate)
+
+
 def gaussian_log_prob(x, mean, log_std):
     return jnp.sum(-0.5 * jnp.square((x - mean) / jnp.exp(log_std)) - log_std
                    - 0.5 * math.log(2 * math.pi), axis=-1)
@@ -350,37 +351,7 @@ def gaussian_entropy(log_std):
     return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
 
 
-# Observation normalisation with running statistics (Chan et al.'s parallel update).
-@struct.dataclass
-class RunningStats:
-    mean: jnp.ndarray
-    var: jnp.ndarray
-    count: jnp.ndarray
-
-    @classmethod
-    def create(cls, size):
-        return cls(jnp.zeros(size), jnp.ones(size), jnp.float32(1e-4))
-
-    def update(self, x):
-        """x (..., size): merge a batch into the statistics."""
-        x = x.reshape(-1, x.shape[-1])
-        n = x.shape[0]
-        batch_mean, batch_var = jnp.mean(x, 0), jnp.var(x, 0)
-        total = self.count + n
-        delta = batch_mean - self.mean
-        mean = self.mean + delta * n / total
-        m2 = self.var * self.count + batch_var * n + jnp.square(delta) * self.count * n / total
-        return RunningStats(mean, m2 / total, total)
-
-    def normalise(self, x):
-        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -10.0, 10.0)
-
-
-# ---------------------------------------------------------------------------------------------
-# Rollout: the frozen policy's mean action, the disturber's sampled force
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "roll out pi_old and d_old": the frozen policy against d_old ================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
 
@@ -409,24 +380,18 @@ class AttackState:
     rng: jax.Array
 
 
-def clip_grad_norm(grads, max_norm: float):
-    """(grads scaled down to a global norm of at most max_norm, their norm before). The
-    disturber and its value function are clipped each on its own, as the training scripts clip
-    each network, so that the disturber's step does not follow the critic's error."""
-    norm = optax.global_norm(grads)
-    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
-
-
 def worst_cost_to_go(args: Args, env) -> float:
     """The value of the absorbing state a fall leads to: maximum cost C_max = R_task_max at every
     step and no force from then on, C_max / (1 - gamma_2). The value function predicts in units
-    of it."""
+    of it. Of the env, not a constant as in the training scripts: the attack serves both
+    robots."""
     return env.R_task_max / (1.0 - args.cost_gamma)
 
 
 def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, rng):
     """The force for the coming step. Returns (force (N, 3) N, the disturber's sample, its log
-    prob); the last two are zeros for the random references."""
+    prob); the last two are zeros for the random references. Not the training scripts' (no
+    force curriculum to follow, and the references of --disturber instead)."""
     if args.disturber == "learned":
         mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
         sample = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
@@ -444,10 +409,10 @@ def disturbance_force(args, disturber, disturber_params, privileged_obs_norm, rn
 def rollout(args, batched_env, policy, policy_params, networks, attack_state: AttackState):
     """Runs the frozen policy against d_old for rollout_length steps. Returns (new attack_state,
     transitions (T, N), per-step statistics for logging)."""
+    env = batched_env.env
     rng, reset_rng = jax.random.split(attack_state.rng)
-    # swapped in where an episode ends
-    pool = batched_env.env.reset_pool(attack_state.env_state, reset_rng)
-    value_after_fall = worst_cost_to_go(args, batched_env.env)
+    pool = env.reset_pool(attack_state.env_state, reset_rng)  # swapped in at episode ends
+    value_after_fall = worst_cost_to_go(args, env)
 
     def value_of(privileged_obs):
         if args.disturber != "learned":  # the random references learn nothing
@@ -466,10 +431,12 @@ def rollout(args, batched_env, policy, policy_params, networks, attack_state: At
             args, networks.disturber, attack_state.disturber_params, privileged_obs_norm,
             k_force)
 
-        next_state, stepped = batched_env.step(env_state, action, force, pool)
+        stepped = batched_env.step(env_state, action, force)  # s_t+1, before any reset
         # a fall is an absorbing state of maximum cost; a time-out bootstraps the final state
         next_value = jnp.where(stepped.info["fell"] > 0, value_after_fall,
                                value_of(stepped.obs["privileged_state"]))
+        # continue from s_t+1, or from a fresh draw where the episode ended
+        next_state = tree_where(stepped.done > 0, env.restart_states(stepped, pool), stepped)
 
         transition = Transition(
             privileged_obs=env_state.obs["privileged_state"],
@@ -500,15 +467,13 @@ def rollout(args, batched_env, policy, policy_params, networks, attack_state: At
     return attack_state, transitions, stats
 
 
-# ---------------------------------------------------------------------------------------------
-# Advantage and losses: Eq. 8's discounted sum of C - eta ||d||, PPO-clip
-# ---------------------------------------------------------------------------------------------
-
-
+# === Algorithm 1, "compute advantage estimation": the disturber's return (Eq. 8), gathered ====
+# === into the update's one typed batch ========================================================
 def gae(rewards, values, next_values, dones, gamma, gae_lambda):
-    """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t] is
-    the value the step bootstraps from (the absorbing state's after a fall, the final state's
-    at a time-out); the recursion stops at every episode end. Returns (advantages, targets)."""
+    """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t]
+    is what step t bootstraps from (the absorbing state's value after a fall, the final
+    state's at a time-out); the recursion stops at every episode end. Returns (advantages,
+    value targets)."""
     deltas = rewards + gamma * next_values - values
 
     def backward(next_advantage, x):
@@ -521,7 +486,12 @@ def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     return advantages, advantages + values
 
 
-def disturber_advantage(transitions: Transition, eta, args: Args):
+def standardise(x):
+    """Zero mean, unit standard deviation over the rollout, as PPO does with its advantage."""
+    return (x - x.mean()) / (x.std() + 1e-8)
+
+
+def disturber_advantage_and_targets(transitions: Transition, eta, args: Args):
     """(The disturber's advantage; its value function's targets), (T, N) each.
 
     Eq. 8: the disturber maximises E[sum_t gamma_2^t (C_t - eta ||d_t||)], so its advantage is
@@ -529,7 +499,8 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
     effect on C arrives over many steps; the one-step C_t - eta ||d_t|| sees the penalty at once
     and almost none of the cost, and taught the attacker to stop pushing (README, "Attacking a
     policy"). The value function learns the discounted sum of C (--critic-target cost, V_cost as
-    in the training scripts) or of C - eta ||d|| (disturber-reward).
+    in the training scripts) or of C - eta ||d|| (disturber-reward). Not the training scripts'
+    disturber_advantage: their V_cost is one of several critics, and always learns C.
     """
     advantage, returns = gae(transitions.cost - eta * transitions.force_norm, transitions.value,
                              transitions.next_value, transitions.done, args.cost_gamma,
@@ -540,37 +511,120 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
     return advantage, returns
 
 
+class Batch(NamedTuple):
+    """Every array the losses read, built once by training_batch: (T, N, ...) each, a
+    minibatch's (B, ...)."""
+
+    privileged_obs: jnp.ndarray  # (T, N, P) the disturber's observation, raw
+    disturber_sample: jnp.ndarray  # (T, N, 3) d_old's Gaussian sample
+    disturber_log_prob: jnp.ndarray  # (T, N) log d_old(sample|s)
+    disturber_advantage: jnp.ndarray  # (T, N) standardised
+    value: jnp.ndarray  # (T, N) V_old(s_t), the value function's
+    returns: jnp.ndarray  # (T, N) its targets
+
+
+def training_batch(args: Args, transitions: Transition, eta) -> Batch:
+    """Algorithm 1's "compute advantage estimation", for the disturber alone (the policy is
+    frozen), at the eta of the rollout."""
+    tr = transitions
+    advantage, returns = disturber_advantage_and_targets(tr, eta, args)
+    return Batch(privileged_obs=tr.privileged_obs, disturber_sample=tr.disturber_sample,
+                 disturber_log_prob=tr.disturber_log_prob,
+                 disturber_advantage=standardise(advantage), value=tr.value, returns=returns)
+
+
+# === Algorithm 1, "update d": the losses ======================================================
 def clipped_surrogate(ratio, advantage, clip_coef):
     """E[min(r A, clip(r, 1 - eps, 1 + eps) A)], PPO's objective (to maximise)."""
     return jnp.mean(jnp.minimum(ratio * advantage,
                                 jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantage))
 
 
-def disturber_loss(disturber_params, batch, disturber, privileged_obs_norm, args):
-    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form)."""
+def clipped_value_loss(value, old_value, target, clip_coef):
+    clipped = old_value + jnp.clip(value - old_value, -clip_coef, clip_coef)
+    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
+
+
+def attack_loss(disturber_params, batch: Batch, disturber, privileged_stats, args):
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
+    disturber_advantage_and_targets). The training scripts' disturber_loss, and the fraction
+    of clipped ratios, which the attack logs as losses/clip_fraction (where the training
+    scripts log the actor's)."""
+    privileged_obs_norm = privileged_stats.normalise(batch.privileged_obs)
     mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
-    log_prob = gaussian_log_prob(batch["disturber_sample"], mean, log_std)
-    ratio = jnp.exp(log_prob - batch["disturber_log_prob"])
-    objective = clipped_surrogate(ratio, batch["disturber_advantage"], args.clip_coef)
+    log_prob = gaussian_log_prob(batch.disturber_sample, mean, log_std)
+    ratio = jnp.exp(log_prob - batch.disturber_log_prob)
+    objective = clipped_surrogate(ratio, batch.disturber_advantage, args.clip_coef)
     entropy = jnp.mean(gaussian_entropy(log_std))
     loss = -objective - args.disturber_ent_coef * entropy
     return loss, {"disturber_objective": objective, "disturber_entropy": entropy,
                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > args.clip_coef)}
 
 
-def critic_loss(critic_params, batch, critic, privileged_obs_norm, args, scale):
-    """The value function's PPO-clipped squared error, in units of worst_cost_to_go."""
-    value = critic.apply(critic_params, privileged_obs_norm)
-    old, target = batch["value"] / scale, batch["return"] / scale
-    clipped = old + jnp.clip(value - old, -args.clip_coef, args.clip_coef)
-    return jnp.mean(jnp.maximum(jnp.square(value - target), jnp.square(clipped - target)))
+def critic_loss(critic_params, batch: Batch, critic, privileged_stats, args, scale):
+    """The value function's PPO-clipped squared error, in units of worst_cost_to_go (scale)."""
+    value = critic.apply(critic_params, privileged_stats.normalise(batch.privileged_obs))
+    return clipped_value_loss(value, batch.value / scale, batch.returns / scale, args.clip_coef)
 
 
-# ---------------------------------------------------------------------------------------------
-# Update: epochs x minibatches of the disturber and its value function, then the eta average
-# ---------------------------------------------------------------------------------------------
+# === Algorithm 1, "update d": PPO epochs x minibatches ========================================
+def clip_grad_norm(grads, max_norm: float):
+    """(grads scaled down to a global norm of at most max_norm, their norm before)."""
+    norm = optax.global_norm(grads)
+    return jax.tree.map(lambda g: g * jnp.minimum(1.0, max_norm / (norm + 1e-6)), grads), norm
 
 
+def ppo_update(args, networks: Networks, optimisers, scale, attack_state: AttackState,
+               batch: Batch):
+    """update_epochs passes over the rollout, each in num_minibatches minibatches: a gradient
+    step of the disturber and one of its value function, each clipped on its own as the
+    training scripts clip each network, so that the disturber's step does not follow the
+    critic's error. scale: worst_cost_to_go, the value function's unit. Returns (attack state
+    with the new networks, the losses' means); the random references learn nothing."""
+    disturber_optimiser, critic_optimiser = optimisers
+    rng, epoch_rng = jax.random.split(attack_state.rng)
+    if args.disturber != "learned":
+        return attack_state.replace(rng=rng), {}
+    privileged_stats = attack_state.privileged_stats
+    batch_size = args.num_envs * args.rollout_length
+    minibatch_size = batch_size // args.num_minibatches
+    # (T, N, ...) -> (T x N, ...): a minibatch is a random draw from the whole rollout (not
+    # the training scripts' slices of every env's time steps, which each device shuffles on
+    # its own: the attack runs on one)
+    batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
+
+    def minibatch_step(carry, minibatch):
+        d_params, d_opt_state, v_params, v_opt_state = carry
+        d_grads, metrics = jax.grad(attack_loss, has_aux=True)(
+            d_params, minibatch, networks.disturber, privileged_stats, args)
+        d_grads, metrics["grad_norm_disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
+        updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
+        d_params = optax.apply_updates(d_params, updates)
+        metrics["value_loss"], v_grads = jax.value_and_grad(critic_loss)(
+            v_params, minibatch, networks.critic, privileged_stats, args, scale)
+        v_grads, metrics["grad_norm_critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
+        updates, v_opt_state = critic_optimiser.update(v_grads, v_opt_state, v_params)
+        v_params = optax.apply_updates(v_params, updates)
+        return (d_params, d_opt_state, v_params, v_opt_state), metrics
+
+    def epoch(carry, rng):
+        permutation = jax.random.permutation(rng, batch_size)  # (T x N,)
+        minibatches = jax.tree.map(
+            lambda x: x[permutation].reshape((args.num_minibatches, minibatch_size)
+                                             + x.shape[1:]), batch)
+        return jax.lax.scan(minibatch_step, carry, minibatches)
+
+    carry = (attack_state.disturber_params, attack_state.disturber_opt_state,
+             attack_state.critic_params, attack_state.critic_opt_state)
+    carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(epoch_rng, args.update_epochs))
+    d_params, d_opt_state, v_params, v_opt_state = carry
+    attack_state = attack_state.replace(
+        disturber_params=d_params, disturber_opt_state=d_opt_state, critic_params=v_params,
+        critic_opt_state=v_opt_state, rng=rng)
+    return attack_state, jax.tree.map(jnp.mean, metrics)
+
+
+# === Algorithm 1, the last line: the eta average; one iteration ===============================
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
     """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
     ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
@@ -579,183 +633,97 @@ def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
 
 
-def update(args, networks, optimisers, scale, attack_state: AttackState, transitions: Transition):
-    """PPO on the disturber and its value function, then eta; the random references learn
-    nothing. scale: worst_cost_to_go, the value function's unit. Returns (state, the losses'
-    means, whether the eta update was skipped)."""
-    disturber_optimiser, critic_optimiser = optimisers
-    metrics = {}
-    d_params, d_opt_state = attack_state.disturber_params, attack_state.disturber_opt_state
-    v_params, v_opt_state = attack_state.critic_params, attack_state.critic_opt_state
-    rng, epoch_rng = jax.random.split(attack_state.rng)
-    if args.disturber == "learned":
-        advantage, returns = disturber_advantage(transitions, attack_state.eta, args)
-        advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)  # as PPO's
-        batch = {"privileged_obs": transitions.privileged_obs,
-                 "disturber_sample": transitions.disturber_sample,
-                 "disturber_log_prob": transitions.disturber_log_prob,
-                 "disturber_advantage": advantage, "value": transitions.value, "return": returns}
-        batch_size = args.num_envs * args.rollout_length
-        batch = jax.tree.map(lambda x: x.reshape((batch_size,) + x.shape[2:]), batch)
-        minibatch_size = batch_size // args.num_minibatches
+def attack_step(args, batched_env, policy, networks: Networks, optimisers,
+                attack_state: AttackState, policy_params: dict):
+    """One iteration of Algorithm 1 with pi frozen (policy_params: policy_arrays). Returns (the
+    next attack state, the iteration's metrics)."""
+    # Roll out pi (frozen, its mean action) and d_old: transitions (s, d, C, s')
+    disturber_log_std_old = attack_state.disturber_params["params"]["log_std"]
+    attack_state, transitions, stats = rollout(args, batched_env, policy, policy_params,
+                                               networks, attack_state)
 
-        def minibatch_step(carry, minibatch):
-            d_params, d_opt_state, v_params, v_opt_state = carry
-            privileged_obs_norm = attack_state.privileged_stats.normalise(
-                minibatch["privileged_obs"])
-            d_grads, metrics = jax.grad(disturber_loss, has_aux=True)(
-                d_params, minibatch, networks.disturber, privileged_obs_norm, args)
-            d_grads, metrics["grad_norm_disturber"] = clip_grad_norm(d_grads, args.max_grad_norm)
-            updates, d_opt_state = disturber_optimiser.update(d_grads, d_opt_state, d_params)
-            d_params = optax.apply_updates(d_params, updates)
-            metrics["value_loss"], v_grads = jax.value_and_grad(critic_loss)(
-                v_params, minibatch, networks.critic, privileged_obs_norm, args, scale)
-            v_grads, metrics["grad_norm_critic"] = clip_grad_norm(v_grads, args.max_grad_norm)
-            updates, v_opt_state = critic_optimiser.update(v_grads, v_opt_state, v_params)
-            v_params = optax.apply_updates(v_params, updates)
-            return (d_params, d_opt_state, v_params, v_opt_state), metrics
+    # Compute advantage estimation: the disturber's on C - eta ||d||, its value function's targets
+    batch = training_batch(args, transitions, attack_state.eta)
 
-        def epoch(carry, rng):
-            permutation = jax.random.permutation(rng, batch_size)
-            minibatches = jax.tree.map(
-                lambda x: x[permutation].reshape((args.num_minibatches, minibatch_size)
-                                                 + x.shape[1:]), batch)
-            return jax.lax.scan(minibatch_step, carry, minibatches)
+    # Update the disturber (PPO on C - eta ||d||) and its value function
+    eta_old = attack_state.eta
+    attack_state, losses = ppo_update(args, networks, optimisers,
+                                      worst_cost_to_go(args, batched_env.env), attack_state,
+                                      batch)
 
-        (d_params, d_opt_state, v_params, v_opt_state), metrics = jax.lax.scan(
-            epoch, (d_params, d_opt_state, v_params, v_opt_state),
-            jax.random.split(epoch_rng, args.update_epochs))
-        metrics = jax.tree.map(jnp.mean, metrics)
-
-    # --- Algorithm 1: the eta average (held with --fixed-eta; meaningless for the references)
-    if args.disturber == "learned" and not args.fixed_eta:
-        eta, skipped = eta_update(attack_state.eta, jnp.sum(transitions.cost),
+    # eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (held with --fixed-eta; meaningless for the
+    # random references)
+    eta, eta_skipped = eta_update(attack_state.eta, jnp.sum(transitions.cost),
                                   jnp.sum(transitions.force_norm), transitions.cost.size,
                                   args.eta_min_force_norm)
-    else:
-        eta, skipped = attack_state.eta, jnp.array(True)
+    if args.fixed_eta or args.disturber != "learned":
+        eta, eta_skipped = attack_state.eta, jnp.array(True)
+
     attack_state = attack_state.replace(
-        disturber_params=d_params, disturber_opt_state=d_opt_state, critic_params=v_params,
-        critic_opt_state=v_opt_state, eta=eta, rng=rng,
+        eta=eta, iteration=attack_state.iteration + 1,
         privileged_stats=attack_state.privileged_stats.update(transitions.privileged_obs))
-    return attack_state, metrics, skipped
+    metrics = iteration_metrics(args, batched_env, attack_state, transitions, stats, losses,
+                                eta_old, eta_skipped, disturber_log_std_old)
+    return attack_state, metrics
 
 
-# ---------------------------------------------------------------------------------------------
-# Attack step: rollout + update, jitted once
-# ---------------------------------------------------------------------------------------------
-
-
-class Networks(NamedTuple):
-    disturber: GaussianPolicy  # d(s), a force in units of max force
-    critic: ValueFunction  # its value function, in units of worst_cost_to_go
-
-
-def make_networks(args: Args) -> Networks:
-    """The disturber and its value function, both of --hidden."""
-    return Networks(disturber=GaussianPolicy(args.hidden, 3, args.disturber_init_std),
-                    critic=ValueFunction(args.hidden))
-
-
-def make_optimisers(args: Args):
-    """Adam for the disturber and for its value function."""
-    return optax.adam(args.disturber_learning_rate), optax.adam(args.critic_learning_rate)
-
-
+# === Logging: the metrics, the progress line, the attacker file ===============================
 def push_and_noise(disturber_sample, log_std, max_force):
     """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
-    mean force over a rollout (from E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip
-    ignored) and its Gaussian's std. force_N mixes the two: at the start it is almost all noise
-    (std 0.2 of the max force, about 32 N in norm), which PPO then shrinks as it learns where to
-    push."""
+    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
+    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
+    does")."""
     sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
     mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
     return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
             jnp.mean(jnp.exp(log_std)) * max_force)
 
 
-def make_attack_step(args, batched_env, policy, networks, optimisers):
-    scale = worst_cost_to_go(args, batched_env.env)
+def iteration_metrics(args, batched_env, attack_state, transitions, stats, losses, eta_old,
+                      eta_skipped, disturber_log_std_old):
+    """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/), and "finite":
+    False when a network or eta is NaN or inf (the loop stops). eta_old: the eta of this
+    iteration's advantage."""
+    dt = batched_env.env.dt
+    done = stats["done"]
+    episodes = jnp.sum(done)
 
-    def attack_step(attack_state: AttackState, policy_params: dict):
-        attack_state, transitions, stats = rollout(args, batched_env, policy, policy_params,
-                                                   networks, attack_state)
-        eta_used = attack_state.eta  # the eta of this iteration's advantage
-        rollout_log_std = attack_state.disturber_params["params"]["log_std"]  # d_old's
-        attack_state, losses, eta_skipped = update(args, networks, optimisers, scale,
-                                                   attack_state, transitions)
-        done = stats["done"]
-        episodes = jnp.sum(done)
+    def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
+        return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
 
-        def per_episode(x):  # mean over the episodes that ended in this rollout, else NaN
-            return jnp.where(episodes > 0, jnp.sum(x * done) / jnp.maximum(episodes, 1.0), jnp.nan)
-
-        log_std = attack_state.disturber_params["params"]["log_std"]
-        charts = {
-            "cost": jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
-            "episodes": episodes,
-            "episode_return": per_episode(stats["episode_return"]),
-            "episode_length_s": per_episode(stats["episode_length"]) * batched_env.env.dt,
-            "fall_fraction": per_episode(stats["fell"]),
-            "falls_per_s": jnp.sum(stats["fell"]) / (done.size * batched_env.env.dt),
-            "reward": jnp.mean(stats["reward"]),
-            "task_reward": jnp.mean(stats["task_reward"]),
-        }
-        if "stood_up" in stats:
-            charts["stood_up"] = jnp.mean(stats["stood_up"])
-        if batched_env.curriculum:
-            charts["terrain_level"] = jnp.mean(
-                attack_state.env_state.info["terrain_level"].astype(jnp.float32))
-        hinf = {
-            "eta": attack_state.eta,
-            "force_N": jnp.mean(transitions.force_norm) * args.max_force,
-            "cost_per_force": jnp.sum(transitions.cost) / jnp.maximum(
-                jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
-            "attack_reward": jnp.mean(transitions.cost - eta_used * transitions.force_norm),
-            "disturber_std": jnp.mean(jnp.exp(log_std)),
-            "eta_update_skipped": eta_skipped.astype(jnp.float32),
-        }
-        if args.disturber == "learned":
-            hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
-                transitions.disturber_sample, rollout_log_std, args.max_force)
-        metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf})
-        finite = jnp.isfinite(attack_state.eta)
-        for leaf in jax.tree.leaves((attack_state.disturber_params, attack_state.critic_params)):
-            finite &= jnp.all(jnp.isfinite(leaf))
-        metrics["finite"] = finite
-        return attack_state.replace(iteration=attack_state.iteration + 1), metrics
-
-    return jax.jit(attack_step, donate_argnums=0)
-
-
-def init_attack_state(args, batched_env, networks, optimisers) -> AttackState:
-    disturber_optimiser, critic_optimiser = optimisers
-    privileged_size = batched_env.env.observation_size["privileged_state"][0]
-    rng = jax.random.PRNGKey(args.seed)
-    rng, k_env, k_dist, k_critic, k_clock = jax.random.split(rng, 5)
-    disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
-    critic_params = networks.critic.init(k_critic, jnp.zeros((1, privileged_size)))
-    # each env's first episode at a random point of its clock, as legged_gym starts
-    env_state = legged.spread_episode_starts(jax.jit(batched_env.reset)(k_env), k_clock,
-                                             batched_env.env.episode_steps)
-    return AttackState(
-        disturber_params=disturber_params,
-        disturber_opt_state=disturber_optimiser.init(disturber_params),
-        critic_params=critic_params,
-        critic_opt_state=critic_optimiser.init(critic_params),
-        privileged_stats=RunningStats.create(privileged_size),
-        eta=jnp.float32(args.eta),
-        env_state=env_state,
-        episode_return=jnp.zeros(args.num_envs),
-        episode_length=jnp.zeros(args.num_envs),
-        iteration=jnp.int32(0),
-        rng=rng,
-    )
-
-
-# ---------------------------------------------------------------------------------------------
-# Logging and checkpoints
-# ---------------------------------------------------------------------------------------------
+    charts = {
+        "cost": jnp.mean(transitions.cost),  # what the attack maximises (minus eta ||d||)
+        "episodes": episodes,
+        "episode_return": per_episode(stats["episode_return"]),
+        "episode_length_s": per_episode(stats["episode_length"]) * dt,
+        "fall_fraction": per_episode(stats["fell"]),
+        "falls_per_s": jnp.sum(stats["fell"]) / (done.size * dt),
+        "reward": jnp.mean(stats["reward"]),
+        "task_reward": jnp.mean(stats["task_reward"]),
+    }
+    if "stood_up" in stats:
+        charts["stood_up"] = jnp.mean(stats["stood_up"])
+    if isinstance(batched_env.env, AliengoEnv) and batched_env.env.curriculum:
+        charts["terrain_level"] = jnp.mean(
+            attack_state.env_state.info["terrain_level"].astype(jnp.float32))
+    hinf = {
+        "eta": attack_state.eta,
+        "force_N": jnp.mean(transitions.force_norm) * args.max_force,
+        "cost_per_force": jnp.sum(transitions.cost) / jnp.maximum(
+            jnp.sum(transitions.force_norm), 1e-9),  # sum C / sum ||d||, what eta follows
+        "attack_reward": jnp.mean(transitions.cost - eta_old * transitions.force_norm),
+        "disturber_std": jnp.mean(jnp.exp(attack_state.disturber_params["params"]["log_std"])),
+        "eta_update_skipped": eta_skipped.astype(jnp.float32),
+    }
+    if args.disturber == "learned":
+        hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+            transitions.disturber_sample, disturber_log_std_old, args.max_force)
+    metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf})
+    finite = jnp.isfinite(attack_state.eta)
+    for leaf in jax.tree.leaves((attack_state.disturber_params, attack_state.critic_params)):
+        finite &= jnp.all(jnp.isfinite(leaf))
+    metrics["finite"] = finite
+    return metrics
 
 
 class Logger:
@@ -819,10 +787,42 @@ def save_attacker_file(path: str, attack_state: AttackState, args: Args, robot: 
     save_attacker(path, attack_state.disturber_params, stats.mean, stats.var, meta)
 
 
-# ---------------------------------------------------------------------------------------------
-# main
-# ---------------------------------------------------------------------------------------------
+# === Setup: the initial state, the jitted step ================================================
+def init_attack_state(args, batched_env, networks, optimisers) -> AttackState:
+    disturber_optimiser, critic_optimiser = optimisers
+    privileged_size = batched_env.env.observation_size["privileged_state"][0]
+    rng = jax.random.PRNGKey(args.seed)
+    rng, k_env, k_dist, k_critic, k_clock = jax.random.split(rng, 5)
+    disturber_params = networks.disturber.init(k_dist, jnp.zeros((1, privileged_size)))
+    critic_params = networks.critic.init(k_critic, jnp.zeros((1, privileged_size)))
+    # each env's first episode at a random point of its clock, as legged_gym starts
+    env_state = legged.spread_episode_starts(jax.jit(batched_env.reset)(k_env), k_clock,
+                                             batched_env.env.episode_steps)
+    return AttackState(
+        disturber_params=disturber_params,
+        disturber_opt_state=disturber_optimiser.init(disturber_params),
+        critic_params=critic_params,
+        critic_opt_state=critic_optimiser.init(critic_params),
+        privileged_stats=RunningStats.create(privileged_size),
+        eta=jnp.float32(args.eta),
+        env_state=env_state,
+        episode_return=jnp.zeros(args.num_envs),
+        episode_length=jnp.zeros(args.num_envs),
+        iteration=jnp.int32(0),
+        rng=rng,
+    )
 
+
+def make_attack_step(args, batched_env, policy, networks: Networks, optimisers):
+    """attack_step, jitted once, its state donated; the frozen policy's arrays are an argument
+    (policy_arrays), not constants of the compiled program."""
+    def step(attack_state, policy_params):
+        return attack_step(args, batched_env, policy, networks, optimisers, attack_state,
+                           policy_params)
+    return jax.jit(step, donate_argnums=0)
+
+
+# === main =====================================================================================
 # What --resume may change: how long the attack goes on and how it logs; the rest is the
 # checkpoint's (run_utils.resumed_args refuses a different value).
 RESUME_CHANGEABLE = ("iterations", "log_every", "save_every", "track")

@@ -805,8 +805,10 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
 
 # === Logging ===================================================================================
 def push_and_noise(disturber_sample, log_std, max_force):
-    """(deliberate push, exploration noise), N: the RMS norm of the disturber's mean force (from
-    E||sample||^2 = ||mean||^2 + sum sigma^2, the clip ignored) and its std (docs/design.md)."""
+    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
+    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
+    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
+    does")."""
     sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
     mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
     return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,

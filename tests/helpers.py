@@ -158,16 +158,3 @@ def transition(script, **fields):
     """script.Transition of fields, pi_old's log std zeros like the action mean unless given."""
     fields.setdefault("action_log_std", jnp.zeros_like(jnp.asarray(fields["action_mean"])))
     return script.Transition(**fields)
-
-
-def make_batch(script, **fields):
-    """A batch of fields for script's losses: a training script's Batch (a field not given
-    None), or the attack's dict."""
-    if hasattr(script, "Batch"):
-        return script.Batch(**{**dict.fromkeys(script.Batch._fields), **fields})
-    return fields
-
-
-def field(batch, name: str):
-    """batch's field name, a training script's Batch's or the attack's dict's."""
-    return batch[name] if isinstance(batch, dict) else getattr(batch, name)

@@ -237,7 +237,7 @@ def test_the_attackers_return_and_its_value_targets_by_hand(critic_target):
                        done=done, value=value, next_value=next_value,
                        disturber_sample=np.zeros((T, N, 3)), disturber_log_prob=np.zeros((T, N)))
     eta = 0.7
-    advantage, returns = map(np.asarray, ad.disturber_advantage(tr, eta, args))
+    advantage, returns = map(np.asarray, ad.disturber_advantage_and_targets(tr, eta, args))
     expected = gae_reference(cost - eta * force_norm, value, next_value, done, 0.9, 0.8)
     np.testing.assert_allclose(advantage, expected, rtol=1e-5, atol=1e-4)
     target_reward = cost if critic_target == "cost" else cost - eta * force_norm

@@ -1,4 +1,4 @@
-"""attack_disturber.py: the update's eta handling and a toy learning check, an attacker that
+"""attack_disturber.py: the attack step's eta handling and a toy learning check, an attacker that
 learns to cause more cost than a random disturber of the same force budget against a fixed
 policy, its output files, SIGTERM and resume, and bad input.
 
@@ -11,6 +11,8 @@ import os
 import signal
 import subprocess
 import sys
+import types
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +86,22 @@ def fake_transitions(net, params, rng, cost_of_force, T=8, N=16, P=5):
 
 
 SCALE = 150.0  # worst_cost_to_go: 1.5 / (1 - 0.99)
+# what attack_step reads of the batched env when its rollout is replaced
+FAKE_BATCHED_ENV = types.SimpleNamespace(env=types.SimpleNamespace(dt=0.02, R_task_max=1.5))
+
+
+def attack_step_on(args, networks, optimisers, ts, tr):
+    """ad.attack_step with its rollout replaced by one that returns the transitions tr:
+    (state, metrics) after the update and the eta average."""
+    zeros = jnp.zeros(tr.cost.shape)
+    stats = {key: zeros for key in ("done", "episode_return", "episode_length", "fell",
+                                    "task_reward", "reward")}
+
+    def rollout(args, batched_env, policy, policy_params, networks, attack_state):
+        return attack_state, tr, stats
+
+    with mock.patch.object(ad, "rollout", rollout):
+        return ad.attack_step(args, FAKE_BATCHED_ENV, None, networks, optimisers, ts, None)
 
 
 def test_eta_follows_sum_cost_over_sum_force_unless_fixed():
@@ -91,20 +109,20 @@ def test_eta_follows_sum_cost_over_sum_force_unless_fixed():
                               jnp.full((8, 16), 0.2), jnp.zeros((8, 16, 3)), jnp.zeros((8, 16)))
     for fixed, expected in ((False, 0.9 * 1.0 + 0.1 * 3.0), (True, 1.0)):
         args, networks, optimisers, ts = fake_update_inputs(fixed_eta=fixed)
-        ts, _, skipped = ad.update(args, networks, optimisers, SCALE, ts, tr)
+        ts, metrics = attack_step_on(args, networks, optimisers, ts, tr)
         assert float(ts.eta) == pytest.approx(expected, rel=1e-6)
-        assert bool(skipped) == fixed
+        assert bool(metrics["hinf/eta_update_skipped"]) == fixed
     # no force: the guard keeps eta
     args, networks, optimisers, ts = fake_update_inputs()
-    ts, _, skipped = ad.update(args, networks, optimisers, SCALE, ts,
-                               tr._replace(force_norm=jnp.zeros((8, 16))))
-    assert float(ts.eta) == 1.0 and bool(skipped)
+    ts, metrics = attack_step_on(args, networks, optimisers, ts,
+                                 tr._replace(force_norm=jnp.zeros((8, 16))))
+    assert float(ts.eta) == 1.0 and bool(metrics["hinf/eta_update_skipped"])
     # the random references learn nothing and keep eta
     for reference in (dict(disturber="uniform"),
                       dict(disturber="uniform-direction", force_magnitude=30.0)):
         args, networks, optimisers, ts = fake_update_inputs(**reference)
         before = jax.tree.leaves((ts.disturber_params, ts.critic_params))
-        ts, _, _ = ad.update(args, networks, optimisers, SCALE, ts, tr)
+        ts, _ = attack_step_on(args, networks, optimisers, ts, tr)
         assert float(ts.eta) == 1.0
         after = jax.tree.leaves((ts.disturber_params, ts.critic_params))
         assert all(np.array_equal(a, b) for a, b in zip(before, after))
@@ -115,7 +133,8 @@ def test_update_moves_the_disturber_towards_the_costly_direction():
     args, networks, optimisers, ts = fake_update_inputs(fixed_eta=True, eta=0.2,
                                                         disturber_learning_rate=3e-3)
     net, _ = networks
-    step = jax.jit(lambda ts, tr: ad.update(args, networks, optimisers, SCALE, ts, tr)[0])
+    step = jax.jit(lambda ts, tr: ad.ppo_update(args, networks, optimisers, SCALE, ts,
+                                                ad.training_batch(args, tr, ts.eta))[0])
     probe = jax.random.normal(jax.random.PRNGKey(7), (256, 5))
 
     def mean_force_x(ts):

@@ -17,9 +17,9 @@ import attack_disturber as ad
 import hinf_ppo_a1_biped as hb
 import hinf_ppo_aliengo as hp
 from tests import golden
-from tests.helpers import field, fresh_main, make_batch
+from tests.helpers import fresh_main
 from tests.test_adversarial_game import toy_training
-from tests.test_attack_disturber import SCALE, fake_update_inputs, one_step_transitions
+from tests.test_attack_disturber import attack_step_on, fake_update_inputs, one_step_transitions
 from tests.test_hinf_ppo import (VARIANT_FLAGS, check_variant_run, tiny,  # noqa: F401
                                  walk_training, workdir)
 from tests.test_update_invariants import synthetic_transitions
@@ -75,7 +75,8 @@ def test_ours_on_the_curriculum_map_trains_and_checkpoints(workdir):  # noqa: F8
 
 def disturber_of(script, hidden=(8,)):
     """(the script's disturber network, its parameters for 3-D observations, args, a function
-    (params, batch) -> (loss, metrics) of the script's disturber_loss)."""
+    (params, batch) -> (loss, metrics) of the script's disturber_loss, the attack's
+    attack_loss)."""
     if script is ad:
         args = ad.Args(hidden=hidden)
         disturber = ad.make_networks(args).disturber
@@ -85,17 +86,22 @@ def disturber_of(script, hidden=(8,)):
     params = disturber.init(jax.random.PRNGKey(0), jnp.zeros((1, 3)))
     stats = script.RunningStats.create(3)
 
+    disturber_loss = ad.attack_loss if script is ad else script.disturber_loss
+
     def loss(params, batch):
-        if script is ad:  # the attack passes the normalised observation
-            return ad.disturber_loss(params, batch, disturber,
-                                     stats.normalise(batch["privileged_obs"]), args)
-        return script.disturber_loss(params, batch, disturber, stats, args)
+        return disturber_loss(params, batch, disturber, stats, args)
 
     def log_prob(params, batch):
-        mean, log_std = disturber.apply(params, stats.normalise(field(batch, "privileged_obs")))
-        return script.gaussian_log_prob(field(batch, "disturber_sample"), mean, log_std)
+        mean, log_std = disturber.apply(params, stats.normalise(batch.privileged_obs))
+        return script.gaussian_log_prob(batch.disturber_sample, mean, log_std)
 
     return params, args, loss, log_prob
+
+
+def batch_of(script, **fields):
+    """script.Batch of fields, those not given None (the losses here read only the
+    disturber's)."""
+    return script.Batch(**{**dict.fromkeys(script.Batch._fields), **fields})
 
 
 def disturber_batch(script, params, log_prob, advantage, ratio):
@@ -105,9 +111,9 @@ def disturber_batch(script, params, log_prob, advantage, ratio):
     fields = dict(privileged_obs=jax.random.normal(k_obs, (B, 3)),
                   disturber_sample=0.3 * jax.random.normal(k_sample, (B, 3)),
                   disturber_advantage=jnp.asarray(advantage, jnp.float32))
-    fields["disturber_log_prob"] = log_prob(params, make_batch(script, **fields)) - (
+    fields["disturber_log_prob"] = log_prob(params, batch_of(script, **fields)) - (
         jnp.log(jnp.asarray(ratio, jnp.float32)))
-    return make_batch(script, **fields)
+    return batch_of(script, **fields)
 
 
 @ALL_SCRIPTS
@@ -124,8 +130,8 @@ def test_the_disturbers_ratio_is_clipped(script):
     assert float(value) == pytest.approx(0.6, rel=1e-5)
 
     def unclipped_part(params):  # -(1/4) sum over the last two of r A
-        ratio = jnp.exp(log_prob(params, batch) - field(batch, "disturber_log_prob"))
-        return -jnp.sum((ratio * field(batch, "disturber_advantage"))[2:]) / 4
+        ratio = jnp.exp(log_prob(params, batch) - batch.disturber_log_prob)
+        return -jnp.sum((ratio * batch.disturber_advantage)[2:]) / 4
 
     for got, want in zip(jax.tree.leaves(jax.grad(lambda p: loss(p, batch)[0])(params)),
                          jax.tree.leaves(jax.grad(unclipped_part)(params))):
@@ -189,11 +195,11 @@ def test_the_training_step_honours_the_eta_guard(script, monkeypatch):
     assert float(metrics["hinf/eta_update_skipped"]) == 0.0
 
 
-def test_the_attacks_update_honours_the_eta_guard():
-    """attack_disturber.update on one-step episodes of ||d|| = 0.01 each: eta stays (the
+def test_the_attack_step_honours_the_eta_guard():
+    """attack_disturber.attack_step on one-step episodes of ||d|| = 0.01 each: eta stays (the
     existing attack test covers only ||d|| = 0)."""
     tr = one_step_transitions(jnp.zeros((8, 16, 5)), jnp.full((8, 16), 0.6),
                               jnp.full((8, 16), 0.01), jnp.zeros((8, 16, 3)), jnp.zeros((8, 16)))
     args, networks, optimisers, ts = fake_update_inputs()
-    ts, _, skipped = ad.update(args, networks, optimisers, SCALE, ts, tr)
-    assert float(ts.eta) == 1.0 and bool(skipped)
+    ts, metrics = attack_step_on(args, networks, optimisers, ts, tr)
+    assert float(ts.eta) == 1.0 and bool(metrics["hinf/eta_update_skipped"])
