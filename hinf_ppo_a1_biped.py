@@ -86,7 +86,8 @@ class Args:
 
     # --- devices (data parallel: the environments split over devices, parameters replicated)
     num_devices: int = 0  # devices to split the environments over; 0 = all, of every process
-    coordinator_address: Optional[str] = None  # multi-host: process 0's host:port ($JAX_...)
+    coordinator_address: Optional[str] = None
+    """multi-host: process 0's host:port (or $JAX_COORDINATOR_ADDRESS)"""
     num_processes: Optional[int] = None  # multi-host: processes, one per host ($JAX_NUM_PROCESSES)
     process_id: Optional[int] = None  # multi-host: this process's index, 0 the coordinator's
 

@@ -91,7 +91,8 @@ class Args:
 
     # --- devices (data parallel: the environments split over devices, parameters replicated)
     num_devices: int = 0  # devices to split the environments over; 0 = all, of every process
-    coordinator_address: Optional[str] = None  # multi-host: process 0's host:port ($JAX_...)
+    coordinator_address: Optional[str] = None
+    """multi-host: process 0's host:port (or $JAX_COORDINATOR_ADDRESS)"""
     num_processes: Optional[int] = None  # multi-host: processes, one per host ($JAX_NUM_PROCESSES)
     process_id: Optional[int] = None  # multi-host: this process's index, 0 the coordinator's
 
@@ -122,11 +123,11 @@ class Args:
     HIMLoco's estimator (docs/design.md, "Velocity estimator")"""
     estimator_hidden: tuple[int, ...] = (256, 128)  # hidden layers of the velocity estimator
     estimator_coef: float = 1.0  # weight of the estimator's mean squared error in the loss
-    estimator_learning_rate: float = 1e-3  # its own fixed Adam rate, as HIMLoco's
+    estimator_learning_rate: float = 1e-3  # the estimator's own fixed Adam rate, as HIMLoco's
     estimator_sees_command: bool = True  # the estimator reads the commands too (off: zeroed)
 
     # --- disturber and H-infinity
-    variant: Optional[str] = None  # ours | ours-no-hinf | ours-no-disturber | baseline
+    variant: Optional[str] = None  # ours | ours-no-hinf | ours-no-disturber | baseline (Section 5)
     disturber: str = "learned"  # learned | curriculum (its bound 0 -> max force) | uniform | none
     hinf_loss: bool = True  # add lambda * L_Hinf to the actor objective and train V_cost
     max_force: float = 100.0  # force bound, N, of the learned, curriculum and uniform disturbers
