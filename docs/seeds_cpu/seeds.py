@@ -17,15 +17,17 @@ its walking test (`eval/none.json`, or the file named in RUNS).
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import os
 import subprocess
+import sys
 
 import numpy as np
 from scipy import stats
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "..", "tools"))
+import summarise_runs  # noqa: E402
 CPU = os.path.join(HERE, "..", "reproduce_cpu")
 BLOCK = 100
 ITERATIONS = 500
@@ -50,14 +52,8 @@ RUNS = {
 
 
 def read_log(folder: str) -> list[dict] | None:
-    """One record per iteration in order (a resumed run's later record wins); None if absent."""
-    for name, opener in (("metrics.jsonl", open), ("metrics.jsonl.gz", gzip.open)):
-        path = os.path.join(folder, name)
-        if os.path.isfile(path):
-            with opener(path, "rt") as f:
-                by_iteration = {r["iteration"]: r for r in map(json.loads, f)}
-            return [by_iteration[i] for i in sorted(by_iteration)]
-    return None
+    """One record per iteration in order (tools/summarise_runs.py's reading); None if absent."""
+    return summarise_runs.read_log(folder) if summarise_runs.log_path(folder) else None
 
 
 def task_rewards(log: list[dict]) -> np.ndarray:
