@@ -958,7 +958,7 @@ def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv)
 # float32 values a rollout stores per env and step (observation, privileged observation, action
 # and its mean and log std, force, scalars), for run_utils.check_memory's lower bound
 ROLLOUT_FLOATS = (AliengoConfig().history_length * legged.PROPRIO_SIZE
-                  + sum(size for _, size in aliengo.PRIVILEGED_LAYOUT) + 3 * 12 + 3 + 8)
+                  + PRIVILEGED_SIZE + 3 * 12 + 3 + 8)
 # what --resume may change; run_utils.resumed_args refuses another value of the rest
 RESUME_CHANGEABLE = ("iterations", "num_devices", "coordinator_address", "num_processes",
                      "process_id", "log_every", "save_every", "track")

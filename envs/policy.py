@@ -32,6 +32,13 @@ ACTIONS = {"aliengo": 12, "a1_biped": 12}  # joint targets of each robot's polic
 _DENSE = re.compile(r"\['Dense_(\d+)'\]\['(kernel|bias)'\]$")
 
 
+def normalise(x, mean, var, xp=jnp):
+    """Raw observations (..., in) as the networks read them, standardised by the normaliser's
+    mean and var and clipped: the one formula of training (RunningStats) and of every reader of
+    a policy or attacker file (MLPFile); xp is jax.numpy or numpy."""
+    return xp.clip((x - mean) / xp.sqrt(var + 1e-8), -NORMALISER_CLIP, NORMALISER_CLIP)
+
+
 @struct.dataclass
 class RunningStats:
     """The training scripts' observation normaliser, running statistics merged by Chan et al.'s
@@ -57,8 +64,7 @@ class RunningStats:
         return RunningStats(mean, m2 / total, total)
 
     def normalise(self, x):
-        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -NORMALISER_CLIP,
-                        NORMALISER_CLIP)
+        return normalise(x, self.mean, self.var)
 
 
 class PolicyFileError(Exception):
@@ -87,8 +93,7 @@ class MLPFile:
 
     def normalise(self, obs, xp=jnp):
         """Raw observations (..., in) as the networks read them: normalised and clipped."""
-        return xp.clip((obs - self.obs_mean) / xp.sqrt(self.obs_var + 1e-8),
-                       -NORMALISER_CLIP, NORMALISER_CLIP)
+        return normalise(obs, self.obs_mean, self.obs_var, xp)
 
     def mean(self, obs, xp=jnp):
         """Deterministic output (the Gaussian's mean) for raw observations (..., in); xp is

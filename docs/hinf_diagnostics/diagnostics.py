@@ -20,14 +20,16 @@ earlier table.json instead, and the markdown marks those seeds with *.
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import math
 import os
+import sys
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "..", "tools"))
+import summarise_runs  # noqa: E402
 CPU = os.path.join(HERE, "..", "reproduce_cpu")
 WORST_COST_TO_GO = 150.0  # V_cost's unit in its loss: C_max / (1 - gamma_2)
 LR_FLOOR = 1e-5
@@ -49,15 +51,8 @@ CANDIDATES = {
 
 
 def read_log(folder: str) -> list[dict] | None:
-    """One record per iteration, in order (a resumed run's later record of an iteration wins);
-    None where the run has no log yet."""
-    for name, opener in (("metrics.jsonl", open), ("metrics.jsonl.gz", gzip.open)):
-        path = os.path.join(folder, name)
-        if os.path.isfile(path):
-            with opener(path, "rt") as f:
-                by_iteration = {r["iteration"]: r for r in map(json.loads, f)}
-            return [by_iteration[i] for i in sorted(by_iteration)]
-    return None
+    """One record per iteration in order (tools/summarise_runs.py's reading); None if absent."""
+    return summarise_runs.read_log(folder) if summarise_runs.log_path(folder) else None
 
 
 def block_statistics(log: list[dict], start: int, stop: int) -> dict:
