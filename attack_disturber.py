@@ -80,9 +80,7 @@ class Args:
     """path of an attack checkpoint (.npz) to continue from, in its own folder; its run's
     arguments are used: a flag not given keeps the checkpoint's value, and only --iterations and
     the logging and saving flags may be given another"""
-    start_over: bool = False
-    """start a new attack in runs/{run_name} although an earlier run is there: that run's folder
-    is moved aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
+    start_over: bool = False  # reuse runs/{run_name}, moving an earlier run aside (.old-*)
 
     # --- environment
     terrain: str = "flat"
@@ -668,17 +666,6 @@ def attack_step(args, batched_env, policy, networks: Networks, optimisers,
 
 
 # === Logging: the metrics, the progress line, the attacker file ===============================
-def push_and_noise(disturber_sample, log_std, max_force):
-    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
-    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
-    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
-    does")."""
-    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
-    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
-    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
-            jnp.mean(jnp.exp(log_std)) * max_force)
-
-
 def iteration_metrics(args, batched_env, attack_state, transitions, stats, losses, eta_old,
                       eta_skipped, disturber_log_std_old):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/), and "finite":
@@ -716,7 +703,7 @@ def iteration_metrics(args, batched_env, attack_state, transitions, stats, losse
         "eta_update_skipped": eta_skipped.astype(jnp.float32),
     }
     if args.disturber == "learned":
-        hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+        hinf["push_N"], hinf["push_noise_N"] = disturbance.push_and_noise(
             transitions.disturber_sample, disturber_log_std_old, args.max_force)
     metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf})
     finite = jnp.isfinite(attack_state.eta)

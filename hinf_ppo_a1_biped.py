@@ -47,7 +47,7 @@ import run_utils
 from envs import A1BipedConfig, A1BipedEnv, a1_biped, disturbance, legged
 from envs.a1_biped import R_TASK_MAX, REWARD_SCALES
 from envs.policy import RunningStats
-from run_utils import UserError, check_bounds, show
+from run_utils import UserError, show
 
 # === Args ====================================================================================
 # The paper's two biped settings (Section 5.4), as (disturber, hinf_loss): the adaptive
@@ -75,9 +75,7 @@ class Args:
     resume: Optional[str] = None
     """checkpoint (.npz) to continue from, in its folder, with its run's flags; only --iterations
     and the logging, saving and device flags may change"""
-    start_over: bool = False
-    """start a new run in runs/{run_name} although an earlier run is there, whose folder is moved
-    aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
+    start_over: bool = False  # reuse runs/{run_name}, moving an earlier run aside (.old-*)
 
     # --- environment (flat ground: the biped task has no terrains, Section 5.4)
     num_envs: int = 4096  # parallel environments (the paper: 4096)
@@ -146,19 +144,8 @@ def validate(args: Args) -> Args:
         run_utils.check_variant(args, VARIANTS, VARIANT_FIELDS)
     run_utils.check_training_flags(args, DISTURBERS)
     run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
-    check_bounds(args, ("eta",), 0.0, low_open=True)
-    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
-                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm"), 0.0)
-    run_utils.check_hinf_flags(args)
-    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda"), 0.0, 1.0)
-    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
-    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
     run_utils.check_layers(args, ("actor_hidden", "critic_hidden"))
     run_utils.check_schedule_flags(args)
-    check_bounds(args, ("num_devices",), 0)
-    check_bounds(args, ("learning_rate", "disturber_learning_rate", "cost_critic_learning_rate",
-                        "clip_coef", "init_action_std", "disturber_init_std",
-                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":
         run_utils.check_warp()
     run_utils.check_episode_length(args, "episode_length_s", A1BipedConfig().dt)
@@ -527,9 +514,8 @@ def training_batch(args: Args, transitions: Transition, eta):
     h, h_actor_standardised = jnp.zeros_like(tr.cost), None
     if args.hinf_loss:
         h = hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
-        # the actor sees h_t standardised, as the advantage, so that lambda weighs the two on
-        # one scale; the dual step keeps the raw mean (docs/design.md, "Making the adversarial
-        # game work", 4)
+        # h_t standardised for the actor, as the advantage, so lambda weighs both on one scale;
+        # the dual step keeps its raw mean (docs/design.md, "Making the adversarial game work", 4)
         h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, tr, args)
         h_actor_standardised = standardise(h_actor)
         diagnostics.update(h_actor_std=jnp.std(h_actor),  # what the standardisation divides by
@@ -677,9 +663,8 @@ def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, ba
 
     def epoch(carry, rng):
         # each env's T steps in a random order of its own, cut into M slices of T / M steps: a
-        # minibatch is one slice of every env, N x T / M transitions, in flat rows, env-major
-        # (shuffled along time only, so each device shuffles its own envs: docs/design.md,
-        # "Minibatches")
+        # minibatch is one slice of every env, N x T / M rows, env-major (shuffled along time
+        # only, so each device shuffles its own envs: docs/design.md, "Minibatches")
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
@@ -752,15 +737,6 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
 
 
 # === Logging ===================================================================================
-def push_and_noise(disturber_sample, log_std, max_force):
-    """(deliberate push, exploration noise), N: the RMS norm of the disturber's mean force (from
-    E||sample||^2 = ||mean||^2 + sum sigma^2, the clip ignored) and its std (docs/design.md)."""
-    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
-    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
-    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
-            jnp.mean(jnp.exp(log_std)) * max_force)
-
-
 def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
                       diagnostics, eta_skipped, disturber_log_std_old):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
@@ -789,7 +765,7 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
     if "l_hinf_surrogate" in losses:
         hinf["l_hinf_surrogate"] = losses.pop("l_hinf_surrogate")
     if args.disturber == "learned":
-        hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+        hinf["push_N"], hinf["push_noise_N"] = disturbance.push_and_noise(
             transitions.disturber_sample, disturber_log_std_old, args.max_force)
     reward_terms = {name: jnp.mean(value) for name, value in ends.reward_terms.items()}
     metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf,

@@ -22,11 +22,10 @@ Algorithm 1, line by line, is `train_step`; each line's function, in file order:
     lambda <- lambda - alpha L_Hinf                       dual_update
     eta <- 0.9 eta + 0.1 sum C / sum ||d_old||            eta_update
 
-Before them: Args and validate, the env wrapper, the networks; after them: logging, setup and
-`main`. The whole iteration is one jitted function; devices, files, signals, flag checks and the
-loop around the step are plumbing, in run_utils.py. docs/design.md explains the choices (with
-their measurements) and maps the paper's equations to the code; docs/reference.md holds the
-outputs and metric names, docs/paper-readings.md the readings of an ambiguous paper.
+Before them come Args, the env wrapper and the networks; after them logging, setup and `main`.
+The iteration is one jitted function; devices, files, signals and flag checks are run_utils.py's.
+docs/design.md gives the choices, their measurements and the equations' map to the code,
+docs/reference.md the outputs and metric names, docs/paper-readings.md the paper's readings.
 """
 
 from __future__ import annotations
@@ -74,9 +73,7 @@ class Args:
     resume: Optional[str] = None
     """checkpoint (.npz) to continue from, in its folder, with its run's flags; only --iterations
     and the logging, saving and device flags may change"""
-    start_over: bool = False
-    """start a new run in runs/{run_name} although an earlier run is there, whose folder is moved
-    aside to runs/{run_name}.old-{time}-{pid} (without this flag it is refused)"""
+    start_over: bool = False  # reuse runs/{run_name}, moving an earlier run aside (.old-*)
 
     # --- environment
     terrain: str = "curriculum"
@@ -118,9 +115,7 @@ class Args:
     run's start (kept on --resume)"""
     actor_hidden: tuple[int, ...] = (512, 256, 128)  # hidden layers of the actor (ELU)
     critic_hidden: tuple[int, ...] = (512, 256, 128)  # hidden layers of V, V_cost and d (ELU)
-    velocity_estimator: bool = True
-    """give the actor an estimate of its base velocity, regressed on its observation history as
-    HIMLoco's estimator (docs/design.md, "Velocity estimator")"""
+    velocity_estimator: bool = True  # feed the actor HIMLoco's estimate of its base velocity
     estimator_hidden: tuple[int, ...] = (256, 128)  # hidden layers of the velocity estimator
     estimator_coef: float = 1.0  # weight of the estimator's mean squared error in the loss
     estimator_learning_rate: float = 1e-3  # the estimator's own fixed Adam rate, as HIMLoco's
@@ -140,9 +135,8 @@ class Args:
     lambda_max: float = 10.0  # upper bound of lambda: dual descent keeps it in [0, lambda_max]
     alpha: float = 0.05  # step size of lambda's dual gradient descent
     hinf_gae_lambda: float = 0.95
-    """GAE lambda of the cost inside the actor's H-infinity term, so that V_cost's error mostly
-    cancels; 0: the paper's one-step h_t; lambda's step always uses h_t (docs/paper-readings.md,
-    6)"""
+    """GAE lambda of the cost in the actor's H-infinity term, so that V_cost's error mostly
+    cancels; 0: the paper's one-step h_t, which lambda's step always uses"""
     cost_gamma: float = 0.99  # gamma_2 of the paper: discount of the cost (V_cost, Eq. 8)
     cost_critic_learning_rate: Optional[float] = 1e-3
     """V_cost's own fixed Adam step size, so its early error shrinks fast; None: the actor's
@@ -162,21 +156,11 @@ def validate(args: Args) -> Args:
     run_utils.check_training_flags(args, DISTURBERS)
     run_utils.check_choice(args.terrain, terrain.TERRAIN_NAMES, "terrain", "terrain")
     run_utils.check_choice(args.impl, legged.IMPLS, "impl", "MJX implementation")
-    check_bounds(args, ("eta",), 0.0, low_open=True)
-    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
-                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm",
-                        "estimator_coef"), 0.0)
-    run_utils.check_hinf_flags(args)
-    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda", "terrain_difficulty"), 0.0, 1.0)
-    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
-    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
+    check_bounds(args, ("estimator_coef",), 0.0)
+    check_bounds(args, ("terrain_difficulty",), 0.0, 1.0)
+    check_bounds(args, ("estimator_learning_rate", "final_action_std"), 0.0, low_open=True)
     run_utils.check_layers(args, ("actor_hidden", "critic_hidden", "estimator_hidden"))
     run_utils.check_schedule_flags(args, action_std=True)
-    check_bounds(args, ("num_devices",), 0)
-    check_bounds(args, ("learning_rate", "disturber_learning_rate", "estimator_learning_rate",
-                        "cost_critic_learning_rate", "clip_coef",
-                        "init_action_std", "final_action_std", "disturber_init_std",
-                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
     if args.impl == "warp":
         run_utils.check_warp(args.terrain)
     run_utils.check_episode_length(args, "episode_length_s", AliengoConfig().dt)
@@ -570,9 +554,8 @@ def training_batch(args: Args, transitions: Transition, eta):
     h, h_actor_standardised = jnp.zeros_like(tr.cost), None
     if args.hinf_loss:
         h = hinf_term(eta, tr.force_norm, tr.cost, tr.cost_value, tr.next_cost_value)
-        # the actor sees h_t standardised, as the advantage, so that lambda weighs the two on
-        # one scale; the dual step keeps the raw mean (docs/design.md, "Making the adversarial
-        # game work", 4)
+        # h_t standardised for the actor, as the advantage, so lambda weighs both on one scale;
+        # the dual step keeps its raw mean (docs/design.md, "Making the adversarial game work", 4)
         h_actor = h if args.hinf_gae_lambda == 0.0 else hinf_term_gae(eta, tr, args)
         h_actor_standardised = standardise(h_actor)
         diagnostics.update(h_actor_std=jnp.std(h_actor),  # what the standardisation divides by
@@ -730,9 +713,8 @@ def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, ba
 
     def epoch(carry, rng):
         # each env's T steps in a random order of its own, cut into M slices of T / M steps: a
-        # minibatch is one slice of every env, N x T / M transitions, in flat rows, env-major
-        # (shuffled along time only, so each device shuffles its own envs: docs/design.md,
-        # "Minibatches")
+        # minibatch is one slice of every env, N x T / M rows, env-major (shuffled along time
+        # only, so each device shuffles its own envs: docs/design.md, "Minibatches")
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
@@ -805,17 +787,6 @@ def train_step(args, batched_env, networks: Networks, optimisers, train_state: T
 
 
 # === Logging ===================================================================================
-def push_and_noise(disturber_sample, log_std, max_force):
-    """(deliberate push, exploration noise), N: the root mean square norm of the disturber's
-    mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2, the norm clip ignored)
-    and its Gaussian's std; force_N mixes the two (docs/design.md, "What the eta average
-    does")."""
-    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
-    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
-    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
-            jnp.mean(jnp.exp(log_std)) * max_force)
-
-
 def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, losses, l_hinf,
                       diagnostics, eta_skipped, disturber_log_std_old):
     """The logged metrics, grouped as cleanRL does (charts/, losses/, hinf/, reward_terms/),
@@ -843,7 +814,7 @@ def iteration_metrics(args, dt, train_state, transitions, ends: EpisodeEnds, los
     if "l_hinf_surrogate" in losses:
         hinf["l_hinf_surrogate"] = losses.pop("l_hinf_surrogate")
     if args.disturber == "learned":
-        hinf["push_N"], hinf["push_noise_N"] = push_and_noise(
+        hinf["push_N"], hinf["push_noise_N"] = disturbance.push_and_noise(
             transitions.disturber_sample, disturber_log_std_old, args.max_force)
     reward_terms = {name: jnp.mean(value) for name, value in ends.reward_terms.items()}
     metrics = run_utils.flatten_groups({"charts": charts, "losses": losses, "hinf": hinf,

@@ -197,21 +197,27 @@ def check_command(command, config, option: str) -> None:
 
 def check_training_flags(args, disturbers: Iterable[str]) -> None:
     """What both training scripts check first: every float finite, the seed, the multi-host
-    flags and the disturber's name."""
+    flags, the disturber's name, and the bounds of the flags they share."""
     check_finite(args)
     check_seed(args.seed)
     check_processes(args)
     check_choice(args.disturber, disturbers, "disturber", "disturber")
-
-
-def check_hinf_flags(args) -> None:
-    """A disturber needs a force bound above 0; lambda starts inside [0, lambda_max]."""
+    check_bounds(args, ("eta",), 0.0, low_open=True)
+    check_bounds(args, ("max_force", "lambda_init", "alpha", "ent_coef", "vf_coef",
+                        "disturber_ent_coef", "desired_kl", "eta_min_force_norm", "num_devices"),
+                 0.0)
     if args.disturber != "none" and args.max_force == 0:
         raise UserError(f"--max-force: is 0 with --disturber {args.disturber}; "
                         "use --disturber none")
     if not args.lambda_max >= args.lambda_init:
         raise UserError(f"--lambda-max: must be >= --lambda-init ({args.lambda_init}), "
                         f"got {args.lambda_max}")
+    check_bounds(args, ("gamma", "gae_lambda", "hinf_gae_lambda"), 0.0, 1.0)
+    # the absorbing fall's cost-to-go is C_max / (1 - gamma_2)
+    check_bounds(args, ("cost_gamma",), 0.0, 1.0, high_open=True)
+    check_bounds(args, ("learning_rate", "disturber_learning_rate", "cost_critic_learning_rate",
+                        "clip_coef", "init_action_std", "disturber_init_std",
+                        "episode_length_s", "max_grad_norm"), 0.0, low_open=True)
 
 
 def check_schedule_flags(args, action_std: bool = False) -> None:

@@ -43,3 +43,15 @@ def uniform_force(rng: jax.Array, max_force: jnp.ndarray, shape: tuple = ()) -> 
     k_mag, k_dir = jax.random.split(rng)
     magnitude = jax.random.uniform(k_mag, shape + (1,)) * max_force
     return magnitude * random_direction(k_dir, shape)
+
+
+def push_and_noise(disturber_sample, log_std, max_force):
+    """A learned disturber's force split into (deliberate push, exploration noise), N: the root
+    mean square norm of its mean force over a rollout (E||sample||^2 = ||mean||^2 + sum sigma^2,
+    the norm clip ignored) and its Gaussian's mean std. disturber_sample: (..., 3) in units of
+    max_force; log_std: (3,). The logged force_N mixes the two (docs/design.md, "What the eta
+    average does")."""
+    sigma2 = jnp.sum(jnp.exp(2.0 * log_std))
+    mean_square = jnp.mean(jnp.sum(jnp.square(disturber_sample), axis=-1))
+    return (jnp.sqrt(jnp.maximum(0.0, mean_square - sigma2)) * max_force,
+            jnp.mean(jnp.exp(log_std)) * max_force)

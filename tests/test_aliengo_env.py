@@ -98,6 +98,20 @@ def test_force_above_the_maximum_is_clipped_keeping_its_direction(nominal):
     np.testing.assert_allclose(np.asarray(clipped), [[6.0, 8.0, 0.0], [3.0, 4.0, 0.0]], rtol=1e-6)
 
 
+def test_push_and_noise_separates_the_disturbers_mean_force_from_its_sampling_noise():
+    # samples of a Gaussian with mean (0.3, -0.4, 0) (|mean| 0.5) and std (0.1, 0.2, 0.3), in
+    # units of a 100 N bound: the push is |mean| x 100 = 50 N, the noise mean(std) x 100 = 20 N
+    log_std = jnp.log(jnp.array([0.1, 0.2, 0.3]))
+    noise = jax.random.normal(jax.random.PRNGKey(0), (200_000, 3))
+    sample = jnp.array([0.3, -0.4, 0.0]) + jnp.exp(log_std) * noise
+    push, noise_n = disturbance.push_and_noise(sample, log_std, 100.0)
+    assert float(push) == pytest.approx(50.0, abs=0.5)
+    assert float(noise_n) == pytest.approx(20.0, rel=1e-6)
+    # no mean force: the push is ~0 however large the noise, not its RMS norm (37 N here)
+    push, _ = disturbance.push_and_noise(jnp.exp(log_std) * noise, log_std, 100.0)
+    assert float(push) < 5.0
+
+
 def test_rewards_match_hand_computation_on_a_real_step(nominal):
     env = nominal.env
     dt = env.dt
