@@ -240,20 +240,32 @@ def has_run_folder(step: Step) -> bool:
     return os.path.isdir(os.path.join(REPO, "runs", name))
 
 
+def read_json(path: str) -> Optional[dict]:
+    """The JSON file at path, or its gzipped copy at path + ".gz" (as docs/ keeps large
+    evaluations); None if neither exists."""
+    if os.path.isfile(path):
+        with open(path) as f:
+            return json.load(f)
+    if os.path.isfile(path + ".gz"):
+        with gzip.open(path + ".gz", "rt") as f:
+            return json.load(f)
+    return None
+
+
 def done(step: Step) -> bool:
     """The step's output exists; for a training or attack step, a policy or attacker at its
     iterations or past them (a run continued longer is not trained again); for an evaluation
-    with expect, a metrics.json of those policies, attackers and sizes."""
+    with expect, a metrics.json (or metrics.json.gz) of those policies, attackers and sizes."""
     path = os.path.join(REPO, step.output)
-    if not os.path.isfile(path):
-        return False
     if step.expect is not None:
         try:
-            with open(path) as f:
-                recorded = json.load(f)
-        except (OSError, ValueError):
+            recorded = read_json(path)
+        except (OSError, ValueError, EOFError):
             return False
-        return all(recorded.get(key) == value for key, value in step.expect.items())
+        return recorded is not None and all(recorded.get(key) == value
+                                            for key, value in step.expect.items())
+    if not os.path.isfile(path):
+        return False
     if step.iterations is None:
         return True
     import numpy as np
@@ -863,11 +875,7 @@ def compare_variants(values: dict, reference: str) -> dict:
 
 
 def load_metrics(path: Optional[str]) -> Optional[dict]:
-    full = os.path.join(REPO, path) if path else ""
-    if not path or not os.path.isfile(full):
-        return None
-    with open(full) as f:
-        return json.load(f)
+    return read_json(os.path.join(REPO, path)) if path else None
 
 
 def robustness_conditions(where: dict) -> list:

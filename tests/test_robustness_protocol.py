@@ -4,6 +4,7 @@ resume/skip logic. Nothing here trains or simulates: the steps' programs are rep
 where they would run (the protocol's commands are evaluate.py's and attack_disturber.py's,
 tested in their own files)."""
 
+import gzip
 import json
 import math
 import os
@@ -213,6 +214,25 @@ def test_an_evaluation_counts_as_done_only_for_its_policies_and_sizes(repo):
         write_metrics(repo / sweep.output, sweep.expect | {key: other}, [])
         assert not reproduce.done(sweep), key
     (repo / sweep.output).write_text("{truncated")
+    assert not reproduce.done(sweep)
+
+
+def test_a_gzipped_evaluation_counts_as_done_and_is_read_as_the_plain_one(repo):
+    """docs/ keeps large metrics.json files as metrics.json.gz: --report-only reads them."""
+    args = robustness_args()
+    steps, _ = reproduce.robustness_plan(args, reproduce.validate_robustness(args))
+    sweep = steps[0]
+    write_metrics(repo / sweep.output, sweep.expect, [{"label": "o1"}])
+    plain = reproduce.load_metrics(sweep.output)
+    with open(repo / sweep.output, "rb") as f, gzip.open(f"{repo / sweep.output}.gz", "wb") as g:
+        g.write(f.read())
+    os.remove(repo / sweep.output)
+    assert reproduce.done(sweep) and reproduce.load_metrics(sweep.output) == plain
+    assert plain["runs"] == [{"label": "o1"}]
+    with gzip.open(f"{repo / sweep.output}.gz", "wt") as g:
+        g.write(json.dumps(sweep.expect | {"seeds": 32, "runs": []}))
+    assert not reproduce.done(sweep)
+    (repo / f"{sweep.output}.gz").write_bytes(b"not gzip")
     assert not reproduce.done(sweep)
 
 
