@@ -277,8 +277,7 @@ class BatchedEnv:
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
     def step(self, state, action, force):
-        """The stepped state, before any reset. force: (num_envs, 3) N, world frame; the env
-        clips its norm to its max_force."""
+        """The stepped state, before any reset; force (num_envs, 3) N, world frame, norm-clipped."""
         state = state.replace(info={**state.info, "disturbance": force})
         return jax.vmap(self.env.step)(state, action)
 
@@ -352,7 +351,6 @@ def gaussian_entropy(log_std):
 # === Algorithm 1, "roll out pi_old and d_old": the frozen policy against d_old ================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
-
     privileged_obs: jnp.ndarray  # (N, P) the disturber's observation, raw
     cost: jnp.ndarray  # (N,) C_t = R_task_max - R_task_t (before dt scaling)
     force_norm: jnp.ndarray  # (N,) ||d_t|| = |force| / max_force, in [0, 1]
@@ -624,8 +622,8 @@ def ppo_update(args, networks: Networks, optimisers, scale, attack_state: Attack
 
 # === Algorithm 1, the last line: the eta average; one iteration ===============================
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
-    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
-    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1), skipped when the mean ||d||
+    is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
     skipped = force_norm_sum < min_mean_force_norm * num_steps
     ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped

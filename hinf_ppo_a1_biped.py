@@ -177,8 +177,7 @@ class BatchedEnv:
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
     def step(self, state, action, force):
-        """The stepped state, before any reset. force: (num_envs, 3) N, world frame; the env
-        clips its norm to its max_force."""
+        """The stepped state, before any reset; force (num_envs, 3) N, world frame, norm-clipped."""
         state = state.replace(info={**state.info, "disturbance": force})
         return jax.vmap(self.env.step)(state, action)
 
@@ -199,7 +198,6 @@ class MLP(nn.Module):
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian with a state-independent log std: the actor pi(a|s) and the
     disturber d(s), which outputs a 3-D force in units of max force."""
-
     hidden: Sequence[int]
     size: int
     init_std: float
@@ -214,7 +212,6 @@ class GaussianPolicy(nn.Module):
 
 class ValueFunction(nn.Module):
     """V(s) for the reward, or V_cost(s) for the cost C."""
-
     hidden: Sequence[int]
 
     @nn.compact
@@ -255,7 +252,6 @@ def gaussian_kl(mean_old, log_std_old, mean, log_std):
 # === Algorithm 1, "roll out pi_old and d_old": the rollout =====================================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
-
     obs: jnp.ndarray  # (N, 270) actor observation, raw
     privileged_obs: jnp.ndarray  # (N, 74) critic / disturber observation, raw
     action: jnp.ndarray  # (N, 12)
@@ -277,7 +273,6 @@ class Transition(NamedTuple):
 class EpisodeEnds(NamedTuple):
     """What each step of the rollout reports for logging, (N,) each: whether an episode ended
     there and, where it did, that episode's totals."""
-
     done: jnp.ndarray  # 1.0 where an episode ended at this step
     episode_return: jnp.ndarray  # its sum of R_t
     episode_length: jnp.ndarray  # its control steps
@@ -425,8 +420,7 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
     return train_state, transitions, ends
 
 
-# === Algorithm 1, "compute advantage estimation": GAE for the reward, the cost, h_t and the ====
-# === disturber's return (Eq. 8), gathered into the update's one typed batch ====================
+# === Algorithm 1, "compute advantage estimation": GAE of R, C, h_t, Eq. 8; one typed batch ====
 def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t]
     is what step t bootstraps from (bootstrap_values); the recursion stops at every episode
@@ -478,7 +472,6 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
 class Batch(NamedTuple):
     """Every array the losses read, built once by training_batch: (T, N, ...) each, a
     minibatch's (B, ...). None where the configuration trains no network that reads it."""
-
     obs: jnp.ndarray  # (T, N, 270) actor observation, raw
     privileged_obs: jnp.ndarray  # (T, N, 74) critic / disturber observation, raw
     action: jnp.ndarray  # (T, N, 12)
@@ -586,8 +579,7 @@ def actor_critic_loss(params, batch: Batch, networks: Networks, stats, lagrange_
 
 
 def disturber_loss(disturber_params, batch: Batch, disturber, privileged_stats, args):
-    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
-    disturber_advantage)."""
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form) on disturber_advantage."""
     privileged_obs_norm = privileged_stats.normalise(batch.privileged_obs)
     mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
     log_prob = gaussian_log_prob(batch.disturber_sample, mean, log_std)
@@ -629,9 +621,8 @@ def adapt_learning_rate(learning_rate, kl, desired_kl):
 
 
 def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, batch: Batch):
-    """update_epochs passes over the rollout, each in num_minibatches minibatches: a gradient
-    step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
-    disturber. Returns (train state with the new networks, the losses' means)."""
+    """update_epochs passes of num_minibatches minibatches, each a step of the actor and critics
+    (lambda fixed) and of a learned disturber. Returns (the new train state, the losses' means)."""
     optimiser, disturber_optimiser = optimisers
     stats = (train_state.obs_stats, train_state.privileged_stats)
     steps_per_minibatch = args.rollout_length // args.num_minibatches
@@ -662,9 +653,8 @@ def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, ba
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
-        # each env's T steps in a random order of its own, cut into M slices of T / M steps: a
-        # minibatch is one slice of every env, N x T / M rows, env-major (shuffled along time
-        # only, so each device shuffles its own envs: docs/design.md, "Minibatches")
+        # each env's T steps in its own random order, cut into M slices: a minibatch is one slice
+        # of every env, N x T / M rows, env-major, shuffled per device (docs/design.md, Minibatches)
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
@@ -695,8 +685,8 @@ def dual_update(lagrange_lambda, mean_h, alpha, lambda_max):
 
 
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
-    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
-    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1), skipped when the mean ||d||
+    is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
     skipped = force_norm_sum < min_mean_force_norm * num_steps
     ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
@@ -844,8 +834,7 @@ def init_train_state(args, batched_env, networks: Networks, optimisers, mesh):
 
 
 def make_train_step(args, batched_env, networks: Networks, optimisers, sharding):
-    """train_step, jitted once, its state donated and laid out over the devices (data
-    parallel: the env axis split, everything else replicated)."""
+    """train_step, jitted once, its state donated and its env axis split over the devices."""
     def step(train_state):
         return train_step(args, batched_env, networks, optimisers, train_state)
     return jax.jit(step, out_shardings=(sharding, run_utils.replicated_like(sharding)),

@@ -22,10 +22,9 @@ Algorithm 1, line by line, is `train_step`; each line's function, in file order:
     lambda <- lambda - alpha L_Hinf                       dual_update
     eta <- 0.9 eta + 0.1 sum C / sum ||d_old||            eta_update
 
-Before them come Args, the env wrapper and the networks; after them logging, setup and `main`.
-The iteration is one jitted function; devices, files, signals and flag checks are run_utils.py's.
-docs/design.md gives the choices, their measurements and the equations' map to the code,
-docs/reference.md the outputs and metric names, docs/paper-readings.md the paper's readings.
+Before them come Args, the env wrapper and the networks; after them logging, setup and `main`
+(devices, files, signals and flag checks are run_utils.py's). docs/design.md: the choices, their
+measurements, the equations' map to the code; docs/reference.md: outputs and metric names.
 """
 
 from __future__ import annotations
@@ -78,9 +77,8 @@ class Args:
     # --- environment
     terrain: str = "curriculum"
     """floor of the training env: curriculum (the paper's map of slopes, stairs and discrete
-    height fields, levels following each robot's progress) | flat | one tile type at
-    --terrain-difficulty (slope_up, slope_down, rough_slope_up, rough_slope_down, stairs_up,
-    stairs_down, discrete)"""
+    fields, levels following each robot's progress) | flat | one tile type at --terrain-difficulty
+    (slope_up, slope_down, rough_slope_up, rough_slope_down, stairs_up, stairs_down, discrete)"""
     terrain_difficulty: float = 0.5  # difficulty in [0, 1] of a single-tile-type terrain
     num_envs: int = 4096  # parallel environments (the paper: 4096)
     episode_length_s: float = 20.0  # episode time-out, s
@@ -192,8 +190,7 @@ class BatchedEnv:
         return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_envs))
 
     def step(self, state, action, force):
-        """The stepped state, before any reset. force: (num_envs, 3) N, world frame; the env
-        clips its norm to its max_force."""
+        """The stepped state, before any reset; force (num_envs, 3) N, world frame, norm-clipped."""
         state = state.replace(info={**state.info, "disturbance": force})
         return jax.vmap(self.env.step)(state, action)
 
@@ -214,7 +211,6 @@ class MLP(nn.Module):
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian with a state-independent log std: the actor pi(a|s) and the
     disturber d(s), which outputs a 3-D force in units of max force."""
-
     hidden: Sequence[int]
     size: int
     init_std: float
@@ -229,7 +225,6 @@ class GaussianPolicy(nn.Module):
 
 class ValueFunction(nn.Module):
     """V(s) for the reward, or V_cost(s) for the cost C."""
-
     hidden: Sequence[int]
 
     @nn.compact
@@ -304,7 +299,6 @@ def gaussian_kl(mean_old, log_std_old, mean, log_std):
 # === Algorithm 1, "roll out pi_old and d_old": the rollout =====================================
 class Transition(NamedTuple):
     """One control step of every environment, (num_envs, ...) each."""
-
     obs: jnp.ndarray  # (N, 270) actor observation, raw
     privileged_obs: jnp.ndarray  # (N, 260) critic / disturber observation, raw
     action: jnp.ndarray  # (N, 12)
@@ -326,7 +320,6 @@ class Transition(NamedTuple):
 class EpisodeEnds(NamedTuple):
     """What each step of the rollout reports for logging, (N,) each: whether an episode ended
     there and, where it did, that episode's totals."""
-
     done: jnp.ndarray  # 1.0 where an episode ended at this step
     episode_return: jnp.ndarray  # its sum of R_t
     episode_length: jnp.ndarray  # its control steps
@@ -465,8 +458,7 @@ def rollout(args, batched_env, networks: Networks, train_state: TrainState):
     return train_state, transitions, ends
 
 
-# === Algorithm 1, "compute advantage estimation": GAE for the reward, the cost, h_t and the ====
-# === disturber's return (Eq. 8), gathered into the update's one typed batch ====================
+# === Algorithm 1, "compute advantage estimation": GAE of R, C, h_t, Eq. 8; one typed batch ====
 def gae(rewards, values, next_values, dones, gamma, gae_lambda):
     """Generalised advantage estimation over a rollout; all arrays (T, N). next_values[t]
     is what step t bootstraps from (bootstrap_values); the recursion stops at every episode
@@ -518,7 +510,6 @@ def disturber_advantage(transitions: Transition, eta, args: Args):
 class Batch(NamedTuple):
     """Every array the losses read, built once by training_batch: (T, N, ...) each, a
     minibatch's (B, ...). None where the configuration trains no network that reads it."""
-
     obs: jnp.ndarray  # (T, N, 270) actor observation, raw
     privileged_obs: jnp.ndarray  # (T, N, 260) critic / disturber observation, raw
     action: jnp.ndarray  # (T, N, 12)
@@ -633,8 +624,7 @@ def actor_critic_loss(params, batch: Batch, networks: Networks, stats, lagrange_
 
 
 def disturber_loss(disturber_params, batch: Batch, disturber, privileged_stats, args):
-    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form, with the advantage of
-    disturber_advantage)."""
+    """-L_disturber: the disturber's PPO-clip surrogate (Eq. 10's form) on disturber_advantage."""
     privileged_obs_norm = privileged_stats.normalise(batch.privileged_obs)
     mean, log_std = disturber.apply(disturber_params, privileged_obs_norm)
     log_prob = gaussian_log_prob(batch.disturber_sample, mean, log_std)
@@ -676,9 +666,8 @@ def adapt_learning_rate(learning_rate, kl, desired_kl):
 
 
 def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, batch: Batch):
-    """update_epochs passes over the rollout, each in num_minibatches minibatches: a gradient
-    step of the actor and critics (lambda fixed) and, with the learned disturber, one of the
-    disturber. Returns (train state with the new networks, the losses' means)."""
+    """update_epochs passes of num_minibatches minibatches, each a step of the actor and critics
+    (lambda fixed) and of a learned disturber. Returns (the new train state, the losses' means)."""
     optimiser, disturber_optimiser = optimisers
     log_std_cap = action_log_std_cap(args, train_state.iteration)
     stats = (train_state.obs_stats, train_state.privileged_stats)
@@ -693,8 +682,7 @@ def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, ba
         learning_rate = adapt_learning_rate(learning_rate, metrics["kl"], args.desired_kl)
         opt_state.hyperparams["learning_rate"] = learning_rate
         updates, opt_state = optimiser.update(grads, opt_state, params)
-        # Adam's step is lr x a direction that does not depend on lr: a network with a fixed
-        # rate of its own has its step rescaled from the actor's KL-adapted rate to that one
+        # Adam's step is lr x an lr-free direction: a network with its own rate is rescaled to it
         own_rates = {"estimator": args.estimator_learning_rate,
                      "cost_critic": args.cost_critic_learning_rate}
         for name, own_rate in own_rates.items():
@@ -712,9 +700,8 @@ def ppo_update(args, networks: Networks, optimisers, train_state: TrainState, ba
         return (params, opt_state, d_params, d_opt_state, learning_rate), metrics
 
     def epoch(carry, rng):
-        # each env's T steps in a random order of its own, cut into M slices of T / M steps: a
-        # minibatch is one slice of every env, N x T / M rows, env-major (shuffled along time
-        # only, so each device shuffles its own envs: docs/design.md, "Minibatches")
+        # each env's T steps in its own random order, cut into M slices: a minibatch is one slice
+        # of every env, N x T / M rows, env-major, shuffled per device (docs/design.md, Minibatches)
         time_order = jax.vmap(jax.random.permutation, in_axes=(0, None), out_axes=1)(
             jax.random.split(rng, args.num_envs), args.rollout_length)  # (T, N)
         env_index = jnp.arange(args.num_envs)  # (N,)
@@ -745,8 +732,8 @@ def dual_update(lagrange_lambda, mean_h, alpha, lambda_max):
 
 
 def eta_update(eta, cost_sum, force_norm_sum, num_steps, min_mean_force_norm):
-    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1). Skipped when the mean
-    ||d|| is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
+    """eta <- 0.9 eta + 0.1 sum(C) / sum(||d_old||) (Algorithm 1), skipped when the mean ||d||
+    is below min_mean_force_norm (no disturbance to divide by). Returns (eta, skipped)."""
     skipped = force_norm_sum < min_mean_force_norm * num_steps
     ratio = cost_sum / jnp.maximum(force_norm_sum, 1e-9)
     return jnp.where(skipped, eta, 0.9 * eta + 0.1 * ratio), skipped
@@ -897,8 +884,7 @@ def init_train_state(args, batched_env, networks: Networks, optimisers, mesh):
 
 
 def make_train_step(args, batched_env, networks: Networks, optimisers, sharding):
-    """train_step, jitted once, its state donated and laid out over the devices (data
-    parallel: the env axis split, everything else replicated)."""
+    """train_step, jitted once, its state donated and its env axis split over the devices."""
     def step(train_state):
         return train_step(args, batched_env, networks, optimisers, train_state)
     return jax.jit(step, out_shardings=(sharding, run_utils.replicated_like(sharding)),
@@ -906,9 +892,8 @@ def make_train_step(args, batched_env, networks: Networks, optimisers, sharding)
 
 
 def save_policy(path: str, train_state: TrainState, args: Args, env: AliengoEnv):
-    """Policy-only file for evaluation and export (run_utils.write_policy): the actor, its std
-    capped as the next rollout would cap it, the velocity estimator that every reader runs first
-    (envs/policy.py), and what a user needs to run them (JSON in "__meta__")."""
+    """Policy-only file (run_utils.write_policy): the actor, its std capped as the next rollout
+    caps it, the velocity estimator every reader runs first (envs/policy.py), JSON "__meta__"."""
     networks, obs_stats = run_utils.to_host((
         {name: train_state.params[name] for name in ("actor", "estimator")
          if name in train_state.params}, train_state.obs_stats))
