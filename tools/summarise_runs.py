@@ -139,6 +139,11 @@ PANELS = {
     "hinf/lambda": ("lambda, the H-infinity multiplier", "dimensionless"),
     "hinf/l_hinf": ("L_Hinf (mean of h_t)", "cost units"),
     "losses/estimator_loss": ("velocity estimator's loss", "squared error (obs. scale)"),
+    "losses/grad_norm_actor": ("actor's gradient norm, before clipping", "global L2 norm (clip 1)"),
+    "losses/entropy": ("action entropy of the policy (12 joints)", "nats; std = exp(H/12 - 1.419)"),
+    "charts/learning_rate": ("learning rate (adaptive-KL schedule)", "Adam step size"),
+    "reward_terms/tracking_lin_vel": ("velocity tracking term exp(-|v_xy - v_cmd|^2 / sigma)",
+                                      "per step, x dt (max 0.02)"),
 }
 # Metrics that are logged but do nothing in a run with these settings (args.json): such a run
 # is left out of that panel rather than drawn as a flat line.
