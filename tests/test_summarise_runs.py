@@ -55,3 +55,25 @@ def test_a_committed_runs_gzipped_log_reads_as_its_plain_log(tmp_path):
     assert summarise_runs.read_log(str(packed)) == summarise_runs.read_log(str(plain)) == records
     assert summarise_runs.block_means(summarise_runs.read_log(str(packed)),
                                       ("charts/task_reward",), 2)[1][3] == [3.5]
+
+
+def test_a_panel_leaves_out_only_the_runs_where_its_metric_plays_no_part(tmp_path):
+    """eta acts through the learned disturber or the H-infinity term's h_t (ours-no-disturber
+    uses it), lambda only with the loss, the push only with a learned disturber."""
+    variants = {"ours": ("learned", True), "ours-no-hinf": ("learned", False),
+                "ours-no-disturber": ("curriculum", True), "baseline": ("curriculum", False)}
+    acts = {}
+    for name, (disturber, hinf_loss) in variants.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "args.json").write_text(
+            json.dumps({"disturber": disturber, "hinf_loss": hinf_loss}))
+        acts[name] = {key: summarise_runs.acts_in(str(tmp_path / name), key)
+                      for key in ("hinf/eta", "hinf/lambda", "hinf/push_N", "charts/cost")}
+    assert acts["ours"] == dict.fromkeys(acts["ours"], True)
+    assert acts["ours-no-hinf"] == {"hinf/eta": True, "hinf/lambda": False, "hinf/push_N": True,
+                                    "charts/cost": True}
+    assert acts["ours-no-disturber"] == {"hinf/eta": True, "hinf/lambda": True,
+                                         "hinf/push_N": False, "charts/cost": True}
+    assert acts["baseline"] == {"hinf/eta": False, "hinf/lambda": False, "hinf/push_N": False,
+                                "charts/cost": True}
+    assert summarise_runs.acts_in(str(tmp_path / "no_args_here"), "hinf/eta")

@@ -147,21 +147,27 @@ PANELS = {
 }
 # Metrics that are logged but do nothing in a run with these settings (args.json): such a run
 # is left out of that panel rather than drawn as a flat line.
-LEARNED_DISTURBER_ONLY = ("hinf/eta", "hinf/push_N", "hinf/push_noise_N", "hinf/eta_update_skipped")
+LEARNED_DISTURBER_ONLY = ("hinf/push_N", "hinf/push_noise_N")
 HINF_LOSS_ONLY = ("hinf/lambda", "hinf/l_hinf", "hinf/l_hinf_surrogate")
+# eta prices the learned disturber's force and enters the H-infinity term's h_t
+ETA_KEYS = ("hinf/eta", "hinf/eta_update_skipped")
 
 
 def acts_in(run: str, key: str) -> bool:
-    """False where the run's args.json says the metric plays no part (eta without a learned
-    disturber, lambda without the H-infinity loss); True when there is no args.json."""
+    """False where the run's args.json says the metric plays no part (eta with neither a learned
+    disturber nor the H-infinity loss, lambda without the loss); True without an args.json."""
     path = os.path.join(run, "args.json")
     if not os.path.isfile(path):
         return True
     with open(path) as f:
         run_args = json.load(f)
-    if key in LEARNED_DISTURBER_ONLY and run_args.get("disturber", "learned") != "learned":
+    learned = run_args.get("disturber", "learned") == "learned"
+    hinf_loss = run_args.get("hinf_loss", True) is not False
+    if key in LEARNED_DISTURBER_ONLY and not learned:
         return False
-    if key in HINF_LOSS_ONLY and run_args.get("hinf_loss", True) is False:
+    if key in HINF_LOSS_ONLY and not hinf_loss:
+        return False
+    if key in ETA_KEYS and not (learned or hinf_loss):
         return False
     return True
 
