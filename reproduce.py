@@ -349,27 +349,8 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         paths.append(path)
     gain = gain_points(where)
     if gain:
-        fig, ax = plt.subplots(figsize=(5.6, 4.0))
-        for k, (variant, points) in enumerate(gain.items()):
-            colour = f"C{k}"
-            force = [p["force_N"]["mean"] for p in points]
-            ax.errorbar(force, [p["cost"]["mean"] for p in points],
-                        xerr=[p["force_N"]["ci95"] or 0.0 for p in points],
-                        yerr=[p["cost"]["ci95"] or 0.0 for p in points], color=colour,
-                        marker="o", capsize=3, label=ALIENGO_VARIANTS[variant])
-            eta = points[0]["eta"]
-            if eta is not None:  # the eta-optimal bound C <= eta ||d||, ||d|| in units of 100 N
-                top = max(force) * 1.1
-                ax.plot([0, top], [0, eta * top / TRAINING_MAX_FORCE_N], color=colour, ls="--",
-                        lw=1, label=f"eta ||d|| (eta {eta:.2f}, end of training)")
-        ax.set_xlabel("mean attacker force ||d|| (N)")
-        ax.set_ylabel("mean cost C per step")
-        ax.set_title(f"Empirical H-infinity gain: attackers of {', '.join(map(str, where['gain']))}"
-                     f" N on {args.terrains[0]}", fontsize=9)
-        ax.legend(fontsize=7)
-        path = os.path.join(out_dir, "fig_gain.png")
-        evaluate.save_figure(fig, path)
-        paths.append(path)
+        attackers = f"attackers of {', '.join(map(str, where['gain']))} N on {args.terrains[0]}"
+        paths.append(gain_figure(gain, attackers, os.path.join(out_dir, "fig_gain.png")))
     biped = load_result(os.path.join(REPO, where["eval"].get(("biped-impulse", "flat"), "")),
                         BIPED_VARIANTS)
     if biped is not None:
@@ -399,6 +380,38 @@ def final_eta(policy: str) -> Optional[float]:
         return None
     last = json.loads(lines[-1])
     return last.get("hinf/eta", last.get("eta"))
+
+
+def gain_figure(gain: dict, attackers: str, path: str) -> str:
+    """Mean cost against mean attacker force per policy (gain_points' points), each with its
+    eta-optimal bound C = eta ||d|| dashed in its colour; a footer says when it was drawn."""
+    import evaluate
+
+    fig, ax = evaluate._pyplot().subplots(figsize=(6.4, 5.6))
+    for k, (variant, points) in enumerate(gain.items()):
+        colour, name = f"C{k}", ALIENGO_VARIANTS.get(variant, variant)
+        force = [p["force_N"]["mean"] for p in points]
+        ax.errorbar(force, [p["cost"]["mean"] for p in points],
+                    xerr=[p["force_N"]["ci95"] or 0.0 for p in points],
+                    yerr=[p["cost"]["ci95"] or 0.0 for p in points], color=colour,
+                    marker="o", capsize=3, label=f"{name}: mean, 95% CI over episodes")
+        eta = points[0]["eta"]
+        if eta is not None:  # the eta-optimal bound C <= eta ||d||, ||d|| in units of 100 N
+            top = max(force) * 1.1
+            ax.plot([0, top], [0, eta * top / TRAINING_MAX_FORCE_N], color=colour, ls="--",
+                    lw=1, label=f"{name}: eta ||d||, its final eta {eta:.2f}")
+    ax.set_xlabel("mean attacker force ||d|| (N)")
+    ax.set_ylabel("mean cost C per step (R_task_max - R_task)")
+    ax.set_title(f"Empirical H-infinity gain: {attackers}", fontsize=9)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False,
+               bbox_to_anchor=(0.5, 0.03))
+    commit, date = commit_and_date()
+    fig.text(0.01, 0.005, f"drawn by reproduce.py at {commit}, {date}", fontsize=6, color="0.3")
+    fig.tight_layout(rect=(0, 0.07 + 0.035 * -(-len(labels) // 2), 1, 1))
+    fig.savefig(path, dpi=120)
+    evaluate._pyplot().close(fig)
+    return path
 
 
 def gain_points(where: dict) -> dict:
