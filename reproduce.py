@@ -387,7 +387,8 @@ def gain_figure(gain: dict, attackers: str, path: str) -> str:
     eta-optimal bound C = eta ||d|| dashed in its colour; a footer says when it was drawn."""
     import evaluate
 
-    fig, ax = evaluate._pyplot().subplots(figsize=(6.4, 5.6))
+    plt = evaluate._pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
     for k, (variant, points) in enumerate(gain.items()):
         colour, name = f"C{k}", ALIENGO_VARIANTS.get(variant, variant)
         force = [p["force_N"]["mean"] for p in points]
@@ -410,7 +411,7 @@ def gain_figure(gain: dict, attackers: str, path: str) -> str:
     fig.text(0.01, 0.005, f"drawn by reproduce.py at {commit}, {date}", fontsize=6, color="0.3")
     fig.tight_layout(rect=(0, 0.07 + 0.035 * -(-len(labels) // 2), 1, 1))
     fig.savefig(path, dpi=120)
-    evaluate._pyplot().close(fig)
+    plt.close(fig)
     return path
 
 
