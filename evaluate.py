@@ -613,8 +613,19 @@ def draw_fall_bars(ax, runs: list, title: str = ""):
     ax.legend(fontsize=8)
 
 
-def save_figure(fig, path: str):
-    fig.tight_layout()
+def footer(result: dict) -> str:
+    """What drew a figure of result, and on which episodes: its footer line."""
+    return (f"evaluate.py at {result.get('commit', 'unknown')}, {result.get('date', '')}: "
+            f"{result['seeds']} episodes x {result['episode_s']:g} s, --seed {result['seed']}; "
+            f"bands, bars: 95% t-interval over episodes")
+
+
+def save_figure(fig, path: str, footer_text: Optional[str] = None):
+    if footer_text:
+        fig.tight_layout(rect=(0, 0.05, 1, 1))
+        fig.text(0.01, 0.01, footer_text, fontsize=6, color="0.3")
+    else:
+        fig.tight_layout()
     fig.savefig(path, dpi=120)
     _pyplot().close(fig)
 
@@ -676,7 +687,7 @@ def write_figures(result: dict, out_dir: str) -> list:
         ax.legend(fontsize=8, loc="lower left")
         path = os.path.join(out_dir, f"tracking_{file_label(run['label'])}"
                                      f"{run_suffix(result, run)}.png")
-        save_figure(fig, path)
+        save_figure(fig, path, footer(result))
         paths.append(path)
     if swept and len(result["push_force_N"]) > 1:
         fig, axes = plt.subplots(1, len(SWEEP_PANELS), figsize=(4.0 * len(SWEEP_PANELS), 3.6))
@@ -685,7 +696,7 @@ def write_figures(result: dict, out_dir: str) -> list:
         fig.suptitle(f"sudden pushes for 0.5 s every 4 s, {where}, {result['seeds']} seeds x "
                      f"{result['episode_s']:g} s (mean, 95% CI over seeds)", fontsize=10)
         path = os.path.join(out_dir, "sweep.png")
-        save_figure(fig, path)
+        save_figure(fig, path, footer(result))
         paths.append(path)
     elif len(result["policies"]) > 1:
         if result["robot"] == "a1_biped":
@@ -699,7 +710,7 @@ def write_figures(result: dict, out_dir: str) -> list:
                                                       f"{where}, {result['seeds']} seeds")
             ax.legend(fontsize=8, loc="lower left")
         path = os.path.join(out_dir, "comparison.png")
-        save_figure(fig, path)
+        save_figure(fig, path, footer(result))
         paths.append(path)
     return paths
 
@@ -894,7 +905,9 @@ def main(args: Args) -> dict:
         first_push = SUDDEN_PERIOD_S if args.protocol == "sudden" else BIPED_PERIOD_S
         print(f"note: no {args.protocol} push falls inside a {args.episode_s:g} s episode (the "
               f"first comes at {first_push:g} s)", flush=True)
+    commit, date = run_utils.commit_and_date()
     result = {
+        "commit": commit, "date": date,
         "protocol": args.protocol, "robot": robot, "terrain": args.terrain,
         "difficulty": args.difficulty, "seeds": args.seeds, "seed": args.seed,
         "episode_s": args.episode_s, "control_dt": dt, "command_vx": args.command_vx,

@@ -41,6 +41,7 @@ import time
 from typing import Optional
 
 from run_utils import UserError  # a bad flag: one line, exit code 2 (every program's)
+from run_utils import commit_and_date
 
 REPO = os.path.dirname(os.path.abspath(__file__))
 
@@ -129,6 +130,9 @@ class Step:
     # for a metrics.json: the values its fields must hold to count as this step's (an
     # evaluation of other policies or attackers into the same folder is run again)
     expect: Optional[dict] = None
+    # for an attacker: the evaluation it is trained for; once that is done, so is this step
+    # (runs/ need not outlive the session that filled it for a later one to go on)
+    needed_by: Optional["Step"] = None
 
 
 def run_name(budget: str, robot: str, variant: str) -> str:
@@ -255,7 +259,10 @@ def read_json(path: str) -> Optional[dict]:
 def done(step: Step) -> bool:
     """The step's output exists; for a training or attack step, a policy or attacker at its
     iterations or past them (a run continued longer is not trained again); for an evaluation
-    with expect, a metrics.json (or metrics.json.gz) of those policies, attackers and sizes."""
+    with expect, a metrics.json (or metrics.json.gz) of those policies, attackers and sizes;
+    for a step needed_by an evaluation, that evaluation done."""
+    if step.needed_by is not None and done(step.needed_by):
+        return True
     path = os.path.join(REPO, step.output)
     if step.expect is not None:
         try:
@@ -343,6 +350,7 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         fig.suptitle(f"{PROTOCOL_TITLES[protocol]}{separator}({args.budget} budget: "
                      f"{first['seeds']} seeds, mean and 95% CI)", fontsize=10)
         fig.tight_layout(rect=(0, 0.12 if len(labels) > legend_columns else 0.06, 1, 1))
+        fig.text(0.01, 0.005, evaluate.footer(first), fontsize=6, color="0.3")
         path = os.path.join(out_dir, f"fig_{protocol}.png")
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
@@ -358,7 +366,7 @@ def build_figures(args: Args, where: dict, out_dir: str) -> list:
         evaluate.draw_fall_bars(ax, biped["runs"], f"A1 biped: 100-150 N for 0.2 s every 5 s "
                                                    f"({biped['seeds']} x {biped['episode_s']:g} s)")
         path = os.path.join(out_dir, "fig_biped_falls.png")
-        evaluate.save_figure(fig, path)
+        evaluate.save_figure(fig, path, evaluate.footer(biped))
         paths.append(path)
     return paths
 
@@ -804,56 +812,69 @@ def validate_robustness(args: RobustnessArgs) -> list:
 
 
 def robustness_plan(args: RobustnessArgs, pairs: list) -> tuple[list, dict]:
-    """The steps in order (the pushes and forces first, then per eta and attacker seed its
-    attackers and their evaluation) and where their results are."""
+    """The steps in order and where their results are. Each variant's policies are evaluated
+    together, apart from the other variants' (a policy's episodes do not depend on its
+    company), so adding a variant runs only its own steps: per variant the pushes and the
+    forces first, then per eta and attacker seed, per variant, its attackers and their
+    evaluation."""
     py = sys.executable
     labels = policy_labels(pairs)
-    paths = [path for _, path in pairs]
+    variants = list(dict.fromkeys(variant for variant, _ in pairs))
+    members = {variant: [(label, path) for label, (v, path) in zip(labels, pairs)
+                         if v == variant] for variant in variants}
     envs, rollout, iterations = args.attack_sizes
     steps = []
     where = {"labels": labels, "variants": {label: v for label, (v, _) in zip(labels, pairs)},
-             "policies": dict(zip(labels, paths)), "sudden": None, "continuous": None,
-             "attack": {}, "attackers": {}}
+             "policies": dict(zip(labels, (path for _, path in pairs))), "sudden": [],
+             "continuous": [], "attack": {}, "attackers": {}}
 
-    def evaluation(name: str, protocol: str, flags: list, attackers: tuple = ()) -> str:
-        out = os.path.join(args.out_dir, "eval", name)
-        command = [py, "evaluate.py", "--policy", *paths, "--labels", *labels,
+    def evaluation(variant: str, name: str, protocol: str, flags: list,
+                   attackers: tuple = ()) -> Step:
+        out = os.path.join(args.out_dir, "eval", variant, name)
+        paths = [path for _, path in members[variant]]
+        names = [label for label, _ in members[variant]]
+        command = [py, "evaluate.py", "--policy", *paths, "--labels", *names,
                    "--protocol", protocol, *flags, "--terrain", args.terrain,
                    "--difficulty", str(args.difficulty), "--seeds", str(args.seeds),
                    "--episode-s", str(args.episode_s), "--seed", str(args.eval_seed),
                    "--out-dir", out]
         # the recorded fields that make an existing metrics.json this step's
-        expect = {"protocol": protocol, "policies": paths, "labels": labels,
+        expect = {"protocol": protocol, "policies": paths, "labels": names,
                   "attackers": list(attackers), "seeds": args.seeds,
                   "episode_s": float(args.episode_s), "terrain": args.terrain,
                   "difficulty": float(args.difficulty), "seed": args.eval_seed}
         if protocol == "sudden":
             expect["push_force_N"] = [float(f) for f in args.push_force]
-        metrics = os.path.join(out, "metrics.json")
-        steps.append(Step(f"evaluate {name}", command, metrics, expect=expect))
-        return metrics
+        return Step(f"evaluate {variant} {name}", command, os.path.join(out, "metrics.json"),
+                    expect=expect)
 
-    where["sudden"] = evaluation("sudden_sweep", "sudden", [
-        "--push-force", *(f"{f:g}" for f in args.push_force)])
-    where["continuous"] = evaluation("continuous", "continuous", [])
+    for variant in variants:
+        steps.append(evaluation(variant, "sudden_sweep", "sudden", [
+            "--push-force", *(f"{f:g}" for f in args.push_force)]))
+        where["sudden"].append(steps[-1].output)
+        steps.append(evaluation(variant, "continuous", "continuous", []))
+        where["continuous"].append(steps[-1].output)
     for eta in args.eta:
         for seed in args.attacker_seeds:
-            attackers = []
-            for label, (variant, path) in zip(labels, pairs):
-                name = attacker_run_name(variant, path, eta, seed, args)
-                attacker = os.path.join("runs", name, "attacker.npz")
-                steps.append(Step(f"attack {label} (eta {eta:g}, seed {seed})", [
-                    py, "attack_disturber.py", "--policy", path, "--fixed-eta", "--eta",
-                    str(eta), "--seed", str(seed), "--max-force", str(args.attack_max_force),
-                    "--num-envs", str(envs), "--rollout-length", str(rollout),
-                    "--iterations", str(iterations), "--terrain", args.terrain,
-                    "--terrain-difficulty", str(args.difficulty), "--run-name", name],
-                    attacker, iterations))
-                attackers.append(attacker)
-                where["attackers"][(label, eta, seed)] = attacker
-            where["attack"][(eta, seed)] = evaluation(
-                f"attack_eta{eta:g}_seed{seed}", "attack", ["--attacker", *attackers],
-                tuple(attackers))
+            for variant in variants:
+                attacks = []
+                for label, path in members[variant]:
+                    name = attacker_run_name(variant, path, eta, seed, args)
+                    attacker = os.path.join("runs", name, "attacker.npz")
+                    attacks.append(Step(f"attack {label} (eta {eta:g}, seed {seed})", [
+                        py, "attack_disturber.py", "--policy", path, "--fixed-eta", "--eta",
+                        str(eta), "--seed", str(seed), "--max-force",
+                        str(args.attack_max_force), "--num-envs", str(envs),
+                        "--rollout-length", str(rollout), "--iterations", str(iterations),
+                        "--terrain", args.terrain, "--terrain-difficulty",
+                        str(args.difficulty), "--run-name", name], attacker, iterations))
+                    where["attackers"][(label, eta, seed)] = attacker
+                attackers = tuple(step.output for step in attacks)
+                evaluate = evaluation(variant, f"attack_eta{eta:g}_seed{seed}", "attack",
+                                      ["--attacker", *attackers], attackers)
+                steps += [dataclasses.replace(step, needed_by=evaluate) for step in attacks]
+                steps.append(evaluate)
+                where["attack"].setdefault((eta, seed), []).append(evaluate.output)
     return steps, where
 
 
@@ -896,23 +917,22 @@ def robustness_conditions(where: dict) -> list:
     """[(protocol, x, {label: [runs]}), ...] of the evaluations there are: x the push magnitude
     (N) of the sudden sweep, None for the continuous forces, the eta of the attackers (the runs
     of a label: one per attacker seed)."""
+    def runs_of(paths: list) -> list:  # the runs of the variants' evaluations there are
+        results = [load_metrics(path) for path in paths]
+        return [run for result in results if result is not None for run in result["runs"]]
+
     conditions = []
-    sweep = load_metrics(where["sudden"])
-    if sweep is not None:
-        for magnitude in sweep["push_force_N"]:
-            conditions.append(("sudden", magnitude, {
-                run["label"]: [run] for run in sweep["runs"]
-                if run["push_force_N"] == magnitude}))
-    continuous = load_metrics(where["continuous"])
-    if continuous is not None:
-        conditions.append(("continuous", None, {run["label"]: [run]
-                                                for run in continuous["runs"]}))
+    sweep = runs_of(where["sudden"])
+    for magnitude in dict.fromkeys(run["push_force_N"] for run in sweep):
+        conditions.append(("sudden", magnitude, {
+            run["label"]: [run] for run in sweep if run["push_force_N"] == magnitude}))
+    continuous = runs_of(where["continuous"])
+    if continuous:
+        conditions.append(("continuous", None, {run["label"]: [run] for run in continuous}))
     by_eta = {}
-    for (eta, _), path in where["attack"].items():
-        result = load_metrics(path)
-        if result is not None:
-            for run in result["runs"]:
-                by_eta.setdefault(eta, {}).setdefault(run["label"], []).append(run)
+    for (eta, _), paths in where["attack"].items():
+        for run in runs_of(paths):
+            by_eta.setdefault(eta, {}).setdefault(run["label"], []).append(run)
     conditions += [("attack", eta, runs) for eta, runs in by_eta.items()]
     return conditions
 
@@ -946,22 +966,6 @@ def summarise_condition(runs_by_label: dict, where: dict, reference: str) -> dic
                 "low": stats_["low"], "high": stats_["high"], "std": stats_["std"],
                 "welch_p_vs_reference": stats_["welch_p"]}
     return {"variants": variants, "policies": policies}
-
-
-def commit_and_date() -> tuple[str, str]:
-    """The checkout's short commit (with '+changes' for uncommitted changes to tracked files)
-    and the date, UTC."""
-    def git(*command):
-        try:
-            return subprocess.run(["git", *command], cwd=REPO, capture_output=True, text=True,
-                                  timeout=30).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    if git("status", "--porcelain", "--untracked-files=no"):
-        commit += "+changes"
-    return commit, time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
 
 
 def robustness_report(args: RobustnessArgs, where: dict, steps_timing: list) -> dict:

@@ -49,6 +49,25 @@ class SaveError(Exception):
     deleted; the run's folder keeps its last complete checkpoint, policy and log."""
 
 
+def commit_and_date() -> tuple[str, str]:
+    """The checkout's short commit ('+changes' for uncommitted changes to tracked files;
+    'unknown' outside git) and the date, UTC: what a figure's footer and a results file say
+    they came from."""
+    import subprocess
+
+    def git(*command):
+        try:
+            return subprocess.run(["git", *command], cwd=os.path.dirname(os.path.abspath(
+                __file__)), capture_output=True, text=True, timeout=30).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    if commit != "unknown" and git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+changes"
+    return commit, time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+
+
 SEED_LIMIT = 2**32  # every program's seeds: [0, 2^32), what evaluate.py and sim2sim.py took
 
 

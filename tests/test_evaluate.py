@@ -9,6 +9,7 @@ CLI run with --video reuses the first from the persistent cache.
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -324,6 +325,11 @@ def test_sudden_end_to_end_records_the_schedule(files, tmp_path):
                                 "comparison.png"])
     assert [r["label"] for r in saved["runs"]] == ["zero-a", "zero-b"]
     assert saved["force_events_s"] == [[4.0, 4.5]]
+    # what made it: the checkout's commit and the date, also in every figure's footer
+    assert re.fullmatch(r"[0-9a-f]{7,}(\+changes)?|unknown", saved["commit"]), saved["commit"]
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d UTC", saved["date"])
+    assert evaluate.footer(saved).startswith(f"evaluate.py at {saved['commit']}, "
+                                             f"{saved['date']}: 3 episodes x 4.6 s, --seed 0")
     assert len(saved["time_s"]) == 230 and saved["command_vx"] == 1.0
     for run in saved["runs"]:
         assert len(run["per_seed"]["mean_vx"]) == 3
@@ -364,12 +370,21 @@ def test_sudden_sweep_end_to_end(files, tmp_path):
         assert run["episodes_without_fall"] == int(np.sum(fell == 0.0))
         np.testing.assert_allclose(ttf[fell == 0.0], 4.6)  # censored at the episode
         assert np.all(ttf[fell > 0.0] < 4.6)  # (no fall on the last step here)
-    default = evaluate.main(evaluate.Args(policy=(files["a"],), labels=("zero",),
+    # the default protocol, with another policy evaluated first: a policy's episodes do not
+    # depend on its company (reproduce.py robustness evaluates each variant apart)
+    other = str(tmp_path / "other.npz")
+    with np.load(files["a"]) as data:
+        arrays = dict(data)
+    arrays["actor['params']['MLP_0']['Dense_1']['bias']"] = np.full(12, 0.4, np.float32)
+    np.savez(other, **arrays)
+    default = evaluate.main(evaluate.Args(policy=(other, files["a"]), labels=("other", "zero"),
                                           protocol="sudden", seeds=3, episode_s=4.6,
                                           out_dir=str(tmp_path / "default")))
     assert "push_force_N" in default and default["push_force_N"] == [150.0]
-    for name, values in default["runs"][0]["per_seed"].items():
+    for name, values in default["runs"][1]["per_seed"].items():
         np.testing.assert_array_equal(values, result["runs"][1]["per_seed"][name], err_msg=name)
+    assert not np.array_equal(default["runs"][0]["per_seed"]["mean_vx"],
+                              default["runs"][1]["per_seed"]["mean_vx"])
 
 
 @pytest.mark.parametrize("flags, message", [

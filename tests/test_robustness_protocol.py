@@ -144,23 +144,32 @@ def test_plan_trains_an_attacker_per_policy_eta_and_seed_and_evaluates_each(repo
     assert where["labels"] == ["ours.1", "ours.2", "baseline.1"]
     attacks = [s for s in steps if s.command[1] == "attack_disturber.py"]
     evaluations = [s for s in steps if s.command[1] == "evaluate.py"]
-    assert len(attacks) == 2 * 2 * 3 and len(evaluations) == 2 + 2 * 2
+    # each variant's policies are evaluated together, apart from the other variant's
+    assert len(attacks) == 2 * 2 * 3 and len(evaluations) == 2 * (2 + 2 * 2)
     assert len({s.output for s in attacks}) == len(attacks)  # a folder per attacker
     for step in attacks:
         command = step.command
         assert "--fixed-eta" in command and step.iterations == 4
         assert command[command.index("--num-envs") + 1] == "16"
         assert command[command.index("--max-force") + 1] == "100.0"
-    # the sweep and the continuous forces first, then each eta and seed's attackers and their
-    # evaluation, which names them in the policies' order
-    assert [s.name for s in steps[:2]] == ["evaluate sudden_sweep", "evaluate continuous"]
+    # each variant's sweep and continuous forces first, then per eta and seed each variant's
+    # attackers and their evaluation, which names them in the policies' order
+    assert [s.name for s in steps[:4]] == [
+        "evaluate ours sudden_sweep", "evaluate ours continuous",
+        "evaluate baseline sudden_sweep", "evaluate baseline continuous"]
     sweep = steps[0].command
     assert sweep[sweep.index("--push-force") + 1:sweep.index("--push-force") + 3] == ["50",
                                                                                       "150"]
-    attack = next(s for s in evaluations if s.name == "evaluate attack_eta2_seed1")
-    named = attack.command[attack.command.index("--attacker") + 1:][:3]
-    assert named == [where["attackers"][(label, 2.0, 1)] for label in where["labels"]]
+    assert sweep[sweep.index("--policy") + 1:sweep.index("--labels")] == ["o1.npz", "o2.npz"]
+    assert steps[0].output == os.path.join("out", "eval", "ours", "sudden_sweep",
+                                           "metrics.json")
+    attack = next(s for s in evaluations if s.name == "evaluate ours attack_eta2_seed1")
+    named = attack.command[attack.command.index("--attacker") + 1:][:2]
+    assert named == [where["attackers"][(label, 2.0, 1)] for label in ("ours.1", "ours.2")]
     assert steps.index(attack) > max(steps.index(s) for s in attacks if s.output in named)
+    assert all(s.needed_by is attack for s in attacks if s.output in named)
+    assert where["attack"][(2.0, 1)] == [attack.output, os.path.join(
+        "out", "eval", "baseline", "attack_eta2_seed1", "metrics.json")]
     # the two policies of ours have attackers of their own (the hash covers the file)
     assert where["attackers"][("ours.1", 1.0, 1)] != where["attackers"][("ours.2", 1.0, 1)]
     reproduce.check_steps(steps)  # every command passes its own program's checks
@@ -182,9 +191,9 @@ def test_plan_trains_an_attacker_per_policy_eta_and_seed_and_evaluates_each(repo
     (["--policy", "ours=o1.npz", "--attack-sizes", "0", "24", "10"],
      "--attack-sizes: num_envs, rollout_length and iterations must be >= 1"),
     (["--policy", "ours=o1.npz", "--push-force", "-5"],
-     "step 'evaluate sudden_sweep': --push-force: must be positive"),
+     "step 'evaluate ours sudden_sweep': --push-force: must be positive"),
     (["--policy", "ours=o1.npz", "--terrain", "moon"],
-     "step 'evaluate sudden_sweep': --terrain: unknown terrain 'moon'"),
+     "step 'evaluate ours sudden_sweep': --terrain: unknown terrain 'moon'"),
     (["--policy", "ours=o1.npz", "--out-dir", "o1.npz"], "--out-dir: o1.npz is a file"),
 ])
 def test_bad_flags_are_refused_in_one_line(repo, capsys, flags, message):
@@ -251,12 +260,39 @@ def test_an_attacker_counts_as_done_at_its_iterations_and_resumes_before(repo):
                                                        "checkpoint.npz")
 
 
+def test_an_attacker_is_done_once_its_evaluation_is_and_a_new_variant_adds_only_its_steps(
+        repo):
+    """The protocol goes on over sessions whose runs/ did not survive: a finished evaluation
+    needs its attackers no more, and the evaluations of the variants there were stay done
+    when a variant joins."""
+    args = robustness_args(policy=("ours=o1.npz", "ours=o2.npz"), eta=(1.0,),
+                           attacker_seeds=(1,))
+    steps, _ = reproduce.robustness_plan(args, reproduce.validate_robustness(args))
+    attack_eval = steps[-1]
+    attacks = [s for s in steps if s.command[1] == "attack_disturber.py"]
+    assert len(attacks) == 2 and not any(reproduce.done(s) for s in attacks)
+    write_metrics(repo / attack_eval.output, attack_eval.expect, [])
+    assert all(reproduce.done(s) for s in attacks)
+    assert not (repo / "runs").exists()  # no attacker file: done by the evaluation alone
+    for step in steps[:2]:
+        write_metrics(repo / step.output, step.expect, [])
+    joined = robustness_args(eta=(1.0,), attacker_seeds=(1,))  # + baseline=b1.npz
+    more, _ = reproduce.robustness_plan(joined, reproduce.validate_robustness(joined))
+    assert [s for s in more if s.name.startswith("evaluate ours")] == [
+        s for s in steps if s.command[1] == "evaluate.py"]
+    assert [s.name for s in more if not reproduce.done(s)] == [
+        "evaluate baseline sudden_sweep", "evaluate baseline continuous",
+        "attack baseline.1 (eta 1, seed 1)", "evaluate baseline attack_eta1_seed1"]
+
+
 def test_run_steps_skips_done_work_resumes_stopped_attackers_and_stops_at_a_failure(
         repo, monkeypatch, capsys):
     args = robustness_args(eta=(1.0,), attacker_seeds=(1,))
     steps, where = reproduce.robustness_plan(args, reproduce.validate_robustness(args))
-    sweep, continuous, attack1, attack2, attack3, attack_eval = steps
-    write_metrics(repo / sweep.output, sweep.expect, [])  # done
+    (sweep, continuous, baseline_sweep, baseline_continuous, attack1, attack2, attack_eval,
+     attack3, baseline_attack_eval) = steps
+    for step in (sweep, baseline_sweep, baseline_continuous):  # done
+        write_metrics(repo / step.output, step.expect, [])
     (repo / os.path.dirname(attack1.output)).mkdir(parents=True)  # stopped: a checkpoint
     (repo / os.path.dirname(attack1.output) / "checkpoint.npz").write_bytes(b"")
     (repo / os.path.dirname(attack2.output)).mkdir(parents=True)  # no checkpoint: start over
@@ -269,14 +305,14 @@ def test_run_steps_skips_done_work_resumes_stopped_attackers_and_stops_at_a_fail
     monkeypatch.setattr(reproduce.subprocess, "call", fake_call)
     timings, failed = reproduce.run_steps(steps, False, {})
     assert failed == attack_eval.name
-    assert [c[1] for c in calls] == ["evaluate.py"] + ["attack_disturber.py"] * 3 + [
+    assert [c[1] for c in calls] == ["evaluate.py"] + ["attack_disturber.py"] * 2 + [
         "evaluate.py"]
     assert calls[1][-2:] == ["--resume", os.path.join(os.path.dirname(attack1.output),
                                                       "checkpoint.npz")]
-    assert calls[2][-1] == "--start-over" and calls[3] == attack3.command
+    assert calls[2][-1] == "--start-over"
     assert timings[0] == {"step": sweep.name, "skipped": True}
     out = capsys.readouterr()
-    assert "[1/6] evaluate sudden_sweep: done already" in out.out
+    assert "[1/9] evaluate ours sudden_sweep: done already" in out.out
     assert f"error: step '{attack_eval.name}' failed (exit 1)" in out.err
     # everything done: nothing runs
     calls.clear()
@@ -291,7 +327,7 @@ def test_a_failed_step_stops_the_command_with_exit_1_and_a_report_of_what_there_
     code = reproduce.cli(["robustness", "--policy", "ours=o1.npz", "--eta", "1",
                           "--attacker-seeds", "1", "--out-dir", "out"])
     out = capsys.readouterr()
-    assert code == 1 and "error: step 'evaluate sudden_sweep' failed (exit 3)" in out.err
+    assert code == 1 and "error: step 'evaluate ours sudden_sweep' failed (exit 3)" in out.err
     report = json.loads((repo / "out" / "robustness.json").read_text())
     assert report["conditions"] == [] and report["steps"][0]["exit_code"] == 3
 
@@ -309,17 +345,20 @@ def test_report_from_evaluations(repo, capsys):
         values = episodes(fell, [4.6 if not f else 2.0 for f in fell], [0.3, 0.5], [0.4, 0.6])
         return runs_for(label, values, policy=where["policies"][label]) | extra
 
-    sweep = by_name["evaluate sudden_sweep"]
-    write_metrics(repo / sweep.output, sweep.expect | {"push_force_N": [50.0, 150.0]}, [
+    def write(name, runs):  # each variant's evaluation holds its own policies' runs
+        for variant in ("ours", "baseline"):
+            step = by_name[f"evaluate {variant} {name}"]
+            write_metrics(repo / step.output, step.expect, [
+                r for r in runs if where["variants"][r["label"]] == variant])
+
+    write("sudden_sweep", [
         run(label, fell, push_force_N=magnitude)
         for magnitude, falls in ((50.0, ([0, 0], [0, 1], [1, 1])),
                                  (150.0, ([1, 1], [1, 1], [1, 1])))
         for label, fell in zip(labels, falls)])
     for seed, falls in ((1, ([0, 1], [1, 1], [1, 1])), (2, ([0, 0], [0, 1], [1, 1]))):
-        step = by_name[f"evaluate attack_eta1_seed{seed}"]
-        write_metrics(repo / step.output, step.expect, [
-            run(label, fell, attacker=f"att{seed}_{label}")
-            for label, fell in zip(labels, falls)])
+        write(f"attack_eta1_seed{seed}", [run(label, fell, attacker=f"att{seed}_{label}")
+                                          for label, fell in zip(labels, falls)])
     assert reproduce.cli(["robustness", "--policy", *args.policy, "--eta", "1",
                           "--attack-sizes", "16", "8", "4", "--push-force", "50", "150",
                           "--seeds", "2", "--episode-s", "4.6", "--out-dir", "out",
@@ -360,8 +399,9 @@ def test_dry_run_lists_the_steps_and_marks_those_done(repo, capsys):
                           "--push-force", "50", "150", "--seeds", "2", "--episode-s", "4.6",
                           "--out-dir", "out", "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "3 attackers (1 eta x 1 seeds x 3 policies) of 16 x 8 x 4, 3 evaluations; 1 of 6 " \
+    assert "3 attackers (1 eta x 1 seeds x 3 policies) of 16 x 8 x 4, 6 evaluations; 1 of 9 " \
            "steps done" in out
-    assert "# evaluate continuous (done)" in out and "# evaluate sudden_sweep\n" in out
+    assert "# evaluate ours continuous (done)" in out
+    assert "# evaluate ours sudden_sweep\n" in out
     assert sum(line.startswith("python attack_disturber.py") for line in out.splitlines()) == 3
     assert not (repo / "out" / "robustness.json").exists()
