@@ -1,10 +1,19 @@
 #!/bin/bash
-# Issue 32 item 4: seconds per iteration of plain PPO at the cpu recipe under the knobs that cut
-# the update (docs/faster_recipe/README.md). Each run: 15 iterations; the median of 4-15 is kept.
+# Issue 32 item 4: seconds per iteration at the cpu recipe under the knobs that cut the update
+# (docs/faster_recipe/README.md), for plain PPO (no argument or `plain`) or the default `ours`
+# (`ours`: its update also trains V_cost and the disturber). Each run: 15 iterations, one after
+# the other; iteration_times.json (plain) or iteration_times_ours.json keeps the median of 4-15.
 cd "$(dirname "$0")/../.." && . .venv/bin/activate
+case ${1:-plain} in
+  plain) flags=(--disturber none --no-hinf-loss); suffix="" ;;
+  ours) flags=(); suffix="_ours" ;;
+  *) echo "usage: $0 [plain|ours]" >&2; exit 2 ;;
+esac
 mkdir -p runs
+configs=()
 run() { # name, extra flags
-  python hinf_ppo_aliengo.py --disturber none --no-hinf-loss --num-envs 512 --rollout-length 24 --iterations 15 --terrain flat --final-action-std 0.2 --action-std-schedule 250 350 --seed 1 --save-every 1000 --run-name time__$1 "${@:2}" > runs/time__$1.log 2>&1
+  python hinf_ppo_aliengo.py "${flags[@]}" --num-envs 512 --rollout-length 24 --iterations 15 --terrain flat --final-action-std 0.2 --action-std-schedule 250 350 --seed 1 --save-every 1000 --run-name "time${suffix}__$1" "${@:2}" > "runs/time${suffix}__$1.log" 2>&1
+  configs+=("$1")
   echo "done $1 $(date)"
 }
 run base
@@ -12,3 +21,21 @@ run epochs3 --update-epochs 3
 run minibatches2 --num-minibatches 2
 run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
 run epochs3_mb2 --update-epochs 3 --num-minibatches 2
+python - "$suffix" "${configs[@]}" <<'EOF'
+import json, sys
+import numpy as np
+suffix, names = sys.argv[1], sys.argv[2:]
+rows = []
+for name in names:
+    with open(f"runs/time{suffix}__{name}/metrics.jsonl") as f:
+        seconds = [json.loads(line)["charts/iteration_s"] for line in f]
+    late = np.asarray(seconds[3:15])  # iterations 4-15: past the compile and the first warm-ups
+    rows.append({"config": name, "first_iteration_s": seconds[0], "median_s": float(np.median(late)),
+                 "min_s": float(late.min()), "max_s": float(late.max()), "n": int(late.size)})
+for row in rows:
+    row["ratio"] = row["median_s"] / rows[0]["median_s"]
+with open(f"docs/faster_recipe/iteration_times{suffix}.json", "w") as f:
+    json.dump(rows, f, indent=1)
+for row in rows:
+    print(f"{row['config']}: median {row['median_s']:.2f} s ({row['min_s']:.2f}-{row['max_s']:.2f}), ratio {row['ratio']:.2f}")
+EOF
