@@ -3,12 +3,16 @@
 # (docs/faster_recipe/README.md), for plain PPO (no argument or `plain`) or the default `ours`
 # (`ours`: its update also trains V_cost and the disturber). Each run: 15 iterations, one after
 # the other; iteration_times.json (plain) or iteration_times_ours.json keeps the median of 4-15.
+# A second argument K > 1 runs round K, the settings in reverse order (a drift of the machine's
+# speed then shows as disagreement between rounds), into iteration_times[_ours]_rK.json.
 cd "$(dirname "$0")/../.." && . .venv/bin/activate
 case ${1:-plain} in
   plain) flags=(--disturber none --no-hinf-loss); suffix="" ;;
   ours) flags=(); suffix="_ours" ;;
-  *) echo "usage: $0 [plain|ours]" >&2; exit 2 ;;
+  *) echo "usage: $0 [plain|ours] [round]" >&2; exit 2 ;;
 esac
+round=${2:-1}
+[ "$round" -gt 1 ] && suffix="${suffix}_r${round}"
 mkdir -p runs
 configs=()
 run() { # name, extra flags
@@ -16,11 +20,22 @@ run() { # name, extra flags
   configs+=("$1")
   echo "done $1 $(date)"
 }
-run base
-run epochs3 --update-epochs 3
-run minibatches2 --num-minibatches 2
-run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
-run epochs3_mb2 --update-epochs 3 --num-minibatches 2
+settings() { # the settings in the round's order
+  if [ "$round" -gt 1 ]; then
+    run epochs3_mb2 --update-epochs 3 --num-minibatches 2
+    run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
+    run minibatches2 --num-minibatches 2
+    run epochs3 --update-epochs 3
+    run base
+  else
+    run base
+    run epochs3 --update-epochs 3
+    run minibatches2 --num-minibatches 2
+    run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
+    run epochs3_mb2 --update-epochs 3 --num-minibatches 2
+  fi
+}
+settings
 python - "$suffix" "${configs[@]}" <<'EOF'
 import json, sys
 import numpy as np
@@ -32,8 +47,9 @@ for name in names:
     late = np.asarray(seconds[3:15])  # iterations 4-15: past the compile and the first warm-ups
     rows.append({"config": name, "first_iteration_s": seconds[0], "median_s": float(np.median(late)),
                  "min_s": float(late.min()), "max_s": float(late.max()), "n": int(late.size)})
+base = next(row for row in rows if row["config"] == "base")
 for row in rows:
-    row["ratio"] = row["median_s"] / rows[0]["median_s"]
+    row["ratio"] = row["median_s"] / base["median_s"]
 with open(f"docs/faster_recipe/iteration_times{suffix}.json", "w") as f:
     json.dump(rows, f, indent=1)
 for row in rows:
