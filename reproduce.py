@@ -870,11 +870,12 @@ def robustness_plan(args: RobustnessArgs, pairs: list) -> tuple[list, dict]:
                         str(args.difficulty), "--run-name", name], attacker, iterations))
                     where["attackers"][(label, eta, seed)] = attacker
                 attackers = tuple(step.output for step in attacks)
-                evaluate = evaluation(variant, f"attack_eta{eta:g}_seed{seed}", "attack",
-                                      ["--attacker", *attackers], attackers)
-                steps += [dataclasses.replace(step, needed_by=evaluate) for step in attacks]
-                steps.append(evaluate)
-                where["attack"].setdefault((eta, seed), []).append(evaluate.output)
+                attack_evaluation = evaluation(variant, f"attack_eta{eta:g}_seed{seed}",
+                                               "attack", ["--attacker", *attackers], attackers)
+                steps += [dataclasses.replace(step, needed_by=attack_evaluation)
+                          for step in attacks]
+                steps.append(attack_evaluation)
+                where["attack"].setdefault((eta, seed), []).append(attack_evaluation.output)
     return steps, where
 
 
