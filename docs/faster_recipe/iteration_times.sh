@@ -20,22 +20,23 @@ run() { # name, extra flags
   configs+=("$1")
   echo "done $1 $(date)"
 }
-settings() { # the settings in the round's order
-  if [ "$round" -gt 1 ]; then
-    run epochs3_mb2 --update-epochs 3 --num-minibatches 2
-    run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
-    run minibatches2 --num-minibatches 2
-    run epochs3 --update-epochs 3
-    run base
-  else
-    run base
-    run epochs3 --update-epochs 3
-    run minibatches2 --num-minibatches 2
-    run width256 --actor-hidden 256 128 64 --critic-hidden 256 128 64
-    run epochs3_mb2 --update-epochs 3 --num-minibatches 2
-  fi
+setting_flags() { # a setting's flags on top of the recipe
+  case $1 in
+    base) ;;
+    epochs3) echo --update-epochs 3 ;;
+    minibatches2) echo --num-minibatches 2 ;;
+    width256) echo --actor-hidden 256 128 64 --critic-hidden 256 128 64 ;;
+    epochs3_mb2) echo --update-epochs 3 --num-minibatches 2 ;;
+  esac
 }
-settings
+order=(base epochs3 minibatches2 width256 epochs3_mb2)
+if [ "$round" -gt 1 ]; then  # the reverse order
+  for ((i = ${#order[@]} - 1; i >= 0; i--)); do reversed+=("${order[i]}"); done
+  order=("${reversed[@]}")
+fi
+for name in "${order[@]}"; do
+  run "$name" $(setting_flags "$name")
+done
 python - "$suffix" "${configs[@]}" <<'EOF'
 import json, sys
 import numpy as np
